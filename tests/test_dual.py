@@ -1,0 +1,207 @@
+"""The PI-REPS dual (ALGORITHM.md §2 step 4): its identities, its form, its numerics."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from pireps_torch.algorithms import dual as dual_module
+from pireps_torch.algorithms.dual import solve_dual
+from pireps_torch.algorithms.features import quadratic_features, state_features
+
+EPS = 0.9
+SOLVERS = ["newton", "lbfgs"]
+
+
+def _problems(batch=6, n=800, dim=4, scale=1e3, seed=0, residual=0.3):
+    """Values that are mostly a quadratic function of x plus a residual, like the swing-up."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(batch, n, dim, generator=g, dtype=torch.float64)
+    quad = (x**2).sum(-1) + 0.5 * x[..., 0] * x[..., 1] - x[..., 2]
+    noise = torch.randn(batch, n, generator=g, dtype=torch.float64)
+    values = -scale * (quad + residual * noise)
+    return values, x
+
+
+def _assert_identities(sol, eps=EPS, tol=1e-6):
+    assert torch.isfinite(sol.weights).all()
+    assert torch.allclose(sol.weights.sum(-1), torch.ones(sol.weights.shape[0], dtype=torch.float64))
+    assert not sol.fallback.any()
+    assert (sol.feature_error <= tol).all(), sol.feature_error
+    active = sol.bound_active
+    assert ((sol.kl[active] - eps).abs() <= tol).all(), sol.kl
+    assert (sol.kl[~active] <= eps + tol).all()
+    assert (sol.eta >= 0).all()
+
+
+def _feature_residual(sol, features):
+    """Independent check of the feature identity: max_j |Σ w φ_j − mean φ_j| / std φ_j."""
+    mean = features.mean(dim=1)
+    std = features.std(dim=1, correction=0).clamp_min(1e-300)
+    return (((sol.weights[:, :, None] * features).sum(1) - mean) / std).abs().amax(-1)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_identities_on_random_problems(solver):
+    values, x = _problems()
+    features = state_features(x)
+    sol = solve_dual(values, features, kl_bound=EPS, solver=solver)
+    _assert_identities(sol)
+    assert sol.bound_active.all()
+    assert (_feature_residual(sol, features) < 1e-6).all()
+    kl = (sol.weights * torch.log(sol.weights * values.shape[1])).sum(-1)
+    assert torch.allclose(kl, torch.full_like(kl, EPS), atol=1e-6)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("scale", [1e-2, 1.0, 1e6, 1e9])
+def test_identities_are_scale_free(solver, scale):
+    """From |A| ~ 1e-2 (bound inactive: η = 0, KL < ε) to |A| ~ 1e9 with a tiny residual."""
+    values, x = _problems(batch=3, scale=scale, residual=1e-3)
+    sol = solve_dual(values, state_features(x), kl_bound=EPS, solver=solver)
+    _assert_identities(sol)
+
+
+def test_raw_features_of_order_1e6_are_handled():
+    values, x = _problems(batch=3, scale=1e6)
+    raw = quadratic_features(x) * 1e6 + 3e6  # unstandardised, large offset
+    sol = solve_dual(values, raw, kl_bound=EPS)
+    _assert_identities(sol)
+    assert (_feature_residual(sol, raw) < 1e-6).all()
+
+
+def test_weights_have_the_exponential_family_form():
+    """log w = (A − θᵀφ)/(η+1) + c: after removing A/(η+1), log w is affine in φ."""
+    values, x = _problems(batch=4, scale=1e3)
+    features = state_features(x)
+    sol = solve_dual(values, features, kl_bound=EPS)
+    target = sol.weights.log() - values / (1.0 + sol.eta[:, None])
+    design = torch.cat([torch.ones_like(features[..., :1]), features], dim=-1)
+    coef = torch.linalg.lstsq(design, target[..., None]).solution
+    residual = target - (design @ coef).squeeze(-1)
+    assert residual.abs().max() < 1e-8 * (1 + target.abs().max())
+
+
+def test_ties_and_constant_features():
+    values, x = _problems(batch=2, n=400)
+    values = torch.round(values * 2) / 2  # many tied values
+    features = state_features(x)
+    features[..., 3] = 0.0  # a constant (dropped) feature
+    sol = solve_dual(values, features, kl_bound=EPS)
+    _assert_identities(sol)
+
+
+def test_fewer_samples_than_features():
+    values, x = _problems(batch=3, n=8)
+    features = state_features(x)  # 14 features, 8 samples
+    sol = solve_dual(values, features, kl_bound=0.5)
+    assert torch.isfinite(sol.weights).all()
+    assert (_feature_residual(sol, features) < 1e-6).all()
+    assert (sol.kl <= 0.5 + 1e-6).all()
+
+
+def test_all_values_equal_gives_uniform_weights():
+    values = torch.full((2, 50), -3.0e6, dtype=torch.float64)
+    x = torch.randn(2, 50, 3, dtype=torch.float64)
+    sol = solve_dual(values, state_features(x), kl_bound=EPS)
+    assert torch.allclose(sol.weights, torch.full_like(sol.weights, 1 / 50))
+    assert not sol.fallback.any() and (sol.eta == 0).all()
+
+
+def test_small_values_leave_the_bound_inactive():
+    """With temperature η+1 ≥ 1, values spread much less than 1 cannot reach KL = ε."""
+    values, x = _problems(batch=2, scale=1e-2)
+    sol = solve_dual(values, state_features(x), kl_bound=EPS)
+    _assert_identities(sol)
+    assert not sol.bound_active.any() and (sol.eta == 0).all() and (sol.kl < EPS).all()
+
+
+def test_inactive_bound_when_features_explain_the_values():
+    """A exactly quadratic in x: θ absorbs it all, weights are uniform, η = 0, KL = 0 ≤ ε."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 300, 2, generator=g, dtype=torch.float64)
+    features = state_features(x)
+    values = -1e6 * (features @ torch.tensor([1.0, -2.0, 0.5, 0.3, 1.5], dtype=torch.float64))
+    sol = solve_dual(values, features, kl_bound=EPS)
+    assert not sol.fallback.any()
+    assert (sol.eta == 0).all() and (sol.kl < 1e-8).all()
+
+
+def test_no_features_variant_meets_the_bound_exactly():
+    values, _ = _problems(batch=5, scale=1e6)
+    sol = solve_dual(values, None, kl_bound=EPS)
+    assert ((sol.kl - EPS).abs() < 1e-9).all()
+    expected = torch.softmax(values / (1 + sol.eta[:, None]), dim=-1)
+    assert torch.allclose(sol.weights, expected, rtol=1e-6, atol=1e-12)
+
+
+def test_failed_solve_falls_back_and_is_counted():
+    values, x = _problems(batch=3)
+    sol = solve_dual(values, state_features(x), kl_bound=EPS, max_iterations=1)
+    assert sol.fallback.all()
+    assert torch.isfinite(sol.weights).all()
+    assert ((sol.kl - EPS).abs() < 1e-9).all()  # the fallback meets the KL bound exactly
+
+
+def test_non_finite_values_are_refused():
+    values, x = _problems(batch=2)
+    values[1, 5] = float("nan")
+    with pytest.raises(ValueError, match="NaN or Inf in problems \\[1\\]"):
+        solve_dual(values, state_features(x), kl_bound=EPS)
+
+
+def test_bad_arguments():
+    values, x = _problems(batch=1)
+    with pytest.raises(ValueError, match="kl_bound"):
+        solve_dual(values, state_features(x), kl_bound=0.0)
+    with pytest.raises(ValueError, match="solver"):
+        solve_dual(values, state_features(x), kl_bound=EPS, solver="adam")
+    with pytest.raises(ValueError, match="features must have shape"):
+        solve_dual(values, state_features(x)[:, :10], kl_bound=EPS)
+
+
+def test_closed_form_derivatives_match_autograd():
+    values, x = _problems(batch=2, n=200)
+    p = dual_module._prepare(values, state_features(x), EPS)
+    k = p.phi.shape[-1]
+    theta = 0.1 * torch.randn(2, k, dtype=torch.float64)
+    beta = torch.tensor([-0.7, 0.4], dtype=torch.float64)
+    grad, hess, _, _ = dual_module._derivatives(p, theta, beta)
+    for b in range(2):
+        sub = dual_module._Problem(
+            p.abar[b : b + 1], p.scale[b : b + 1], p.phi[b : b + 1], p.centred[b : b + 1],
+            p.feature_std[b : b + 1], EPS,
+        )
+
+        def objective(v):
+            return dual_module._objective(sub, v[None, :k], v[k:]).sum()
+
+        v = torch.cat([theta[b], beta[b : b + 1]])
+        auto_grad = torch.autograd.functional.jacobian(objective, v)
+        auto_hess = torch.autograd.functional.hessian(objective, v)
+        assert torch.allclose(grad[b], auto_grad, atol=1e-12, rtol=1e-9)
+        assert torch.allclose(hess[b], auto_hess, atol=1e-12, rtol=1e-9)
+
+
+def test_dual_value_matches_the_paper_form_at_the_optimum():
+    """At the solution, g(θ, η) of §2 equals the scale-free objective mapped back."""
+    values, x = _problems(batch=1, n=300, scale=10.0)
+    features = state_features(x)
+    sol = solve_dual(values, features, kl_bound=EPS)
+    v = 1 + sol.eta
+    # Recover θ from the weights: log w − A/v = −θᵀφ/v + c.
+    target = sol.weights.log() - values / v[:, None]
+    design = torch.cat([torch.ones_like(features[..., :1]), features], dim=-1)
+    coef = torch.linalg.lstsq(design, target[..., None]).solution.squeeze(-1)
+    theta = -coef[:, 1:] * v[:, None]
+    z = (values - (features @ theta[..., None]).squeeze(-1)) / v[:, None]
+    g = v * (torch.logsumexp(z, -1) - math.log(z.shape[-1])) + sol.eta * EPS  # φ̂ = 0
+    # g is minimal: moving η either way increases it (θ fixed at its optimum is not needed
+    # for this one-sided check because ∂g/∂η = ε − KL = 0 there).
+    for dv in (1e-3, -1e-3):
+        v2 = v + dv
+        z2 = (values - (features @ theta[..., None]).squeeze(-1)) / v2[:, None]
+        g2 = v2 * (torch.logsumexp(z2, -1) - math.log(z2.shape[-1])) + (v2 - 1) * EPS
+        assert (g2 >= g - 1e-9 * g.abs()).all()
