@@ -1,0 +1,79 @@
+"""Small batched Gaussian helpers used by policies, rollouts and fits."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def log_density(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
+    """log N(r; 0, L Lᵀ) for a residual r = y − mean.
+
+    Args:
+        residual: shape (B, ..., m).
+        scale_tril: lower Cholesky factor L, shape (m, m) or (B, m, m); a batched L pairs
+            with the leading dimension B of ``residual``.
+
+    Returns:
+        shape (B, ...).
+    """
+    m = residual.shape[-1]
+    if scale_tril.ndim == 2:
+        flat = residual.reshape(-1, m).T  # (m, M)
+        white = torch.linalg.solve_triangular(scale_tril, flat, upper=False)
+        maha = (white**2).sum(dim=0).reshape(residual.shape[:-1])
+        log_det = torch.log(torch.diagonal(scale_tril)).sum()
+    else:
+        batch = residual.shape[0]
+        flat = residual.reshape(batch, -1, m).transpose(-1, -2)  # (B, m, M)
+        white = torch.linalg.solve_triangular(scale_tril, flat, upper=False)
+        maha = (white**2).sum(dim=-2).reshape(residual.shape[:-1])
+        log_det = torch.log(torch.diagonal(scale_tril, dim1=-2, dim2=-1)).sum(dim=-1)
+        log_det = log_det.reshape((batch,) + (1,) * (residual.ndim - 2))
+    return -0.5 * maha - log_det - 0.5 * m * math.log(2 * math.pi)
+
+
+def project_psd(cov: torch.Tensor, min_eigenvalue: float) -> torch.Tensor:
+    """The symmetric matrix with eigenvalues floored at ``min_eigenvalue``, shape as ``cov``.
+
+    This is the projection onto the cone of matrices ⪰ min_eigenvalue·I in the Frobenius
+    norm (ALGORITHM.md §2 step 5: Σ_t = Cov_w − Σ_ε, floored).
+    """
+    sym = 0.5 * (cov + cov.transpose(-1, -2))
+    evals, evecs = torch.linalg.eigh(sym)
+    evals = evals.clamp_min(min_eigenvalue)
+    return (evecs * evals[..., None, :]) @ evecs.transpose(-1, -2)
+
+
+def weighted_least_squares(
+    inputs: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor, ridge: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted ridge regression of targets on [1, inputs], batched over the leading dim.
+
+    The intercept is not regularised; the ridge is relative to the mean weighted second
+    moment of the inputs, so it is scale-free.
+
+    Args:
+        inputs: shape (B, N, n).
+        targets: shape (B, N, m).
+        weights: non-negative, shape (B, N), each row summing to 1.
+        ridge: relative ridge ≥ 0.
+
+    Returns:
+        (coef (B, m, n+1) with the intercept in column 0, weighted residual covariance
+        Σ_i w_i r_i r_iᵀ (B, m, m)).
+    """
+    design = torch.cat([torch.ones_like(inputs[..., :1]), inputs], dim=-1)  # (B, N, n+1)
+    weighted = design * weights[..., None]
+    gram = weighted.transpose(-1, -2) @ design  # (B, n+1, n+1)
+    moment = torch.diagonal(gram, dim1=-2, dim2=-1)[:, 1:].mean(dim=-1).clamp_min(1e-12)
+    penalty = torch.ones(design.shape[-1], dtype=design.dtype, device=design.device)
+    penalty[0] = 0.0
+    gram = gram + (ridge * moment)[:, None, None] * torch.diag_embed(penalty).expand_as(gram)
+    # A tiny absolute jitter keeps degenerate (e.g. all-equal) inputs solvable.
+    gram = gram + 1e-12 * torch.eye(design.shape[-1], dtype=design.dtype, device=design.device)
+    coef = torch.linalg.solve(gram, weighted.transpose(-1, -2) @ targets).transpose(-1, -2)
+    residual = targets - design @ coef.transpose(-1, -2)
+    cov = (residual * weights[..., None]).transpose(-1, -2) @ residual
+    return coef, cov

@@ -1,0 +1,126 @@
+"""Time-varying linear-Gaussian policy π_t(u|x) = N(k_t + K_t x, Σ_t) (ALGORITHM.md §2 step 5)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares
+from pireps_torch.validation import check_positive, check_positive_int, resolve_dtype
+
+
+class LinearGaussianPolicy(nn.Module):
+    """A time-varying linear feedback law with Gaussian exploration.
+
+    The total control that acts on the system is ũ = u + ε, so its density is
+    π̃_t(ũ|x) = N(ũ; k_t + K_t x, Σ_t + Σ_ε).
+
+    Args:
+        horizon: T, number of control steps.
+        state_dim: n.
+        action_dim: m.
+        init_std: initial exploration std per action dimension (Σ_0 = init_std² I).
+        min_std: floor of the exploration std after each fit (eigenvalue floor of Σ_t).
+        ridge: relative ridge of the weighted least-squares fit of the gains.
+        feedback: if False, K_t ≡ 0 (open-loop controls, as in iterative PI control).
+        dtype, device: of the parameters.
+
+    Buffers:
+        offset k (T, m), gain K (T, m, n), covariance Σ (T, m, m).
+    """
+
+    def __init__(
+        self,
+        *,
+        horizon: int,
+        state_dim: int,
+        action_dim: int,
+        init_std: float = 1.0,
+        min_std: float = 1e-3,
+        ridge: float = 1e-8,
+        feedback: bool = True,
+        dtype: torch.dtype | str = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        super().__init__()
+        check_positive_int("horizon", horizon)
+        check_positive_int("state_dim", state_dim)
+        check_positive_int("action_dim", action_dim)
+        check_positive("init_std", init_std)
+        check_positive("min_std", min_std)
+        if ridge < 0:
+            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
+        self.min_std, self.ridge, self.feedback = float(min_std), float(ridge), bool(feedback)
+        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        self.register_buffer("offset", torch.zeros(horizon, action_dim, **kw))
+        self.register_buffer("gain", torch.zeros(horizon, action_dim, state_dim, **kw))
+        eye = torch.eye(action_dim, **kw)
+        self.register_buffer("cov", (init_std**2 * eye).expand(horizon, -1, -1).clone())
+
+    def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
+        """k_t + K_t x, shape (..., m) for x of shape (..., n)."""
+        return self.offset[t] + x @ self.gain[t].T
+
+    def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
+        """The mean command: the learned controller without exploration, (..., m)."""
+        return self.mean(t, x)
+
+    def sample(
+        self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """u ~ N(k_t + K_t x, Σ_t), shape (..., m)."""
+        xi = torch.randn(
+            x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
+        )
+        return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T
+
+    def means(self, x: torch.Tensor) -> torch.Tensor:
+        """μ_t(x_t) for all steps, x (T, ..., n) → (T, ..., m)."""
+        shape = x.shape
+        flat = x.reshape(shape[0], -1, shape[-1])
+        mu = self.offset[:, None, :] + flat @ self.gain.transpose(-1, -2)
+        return mu.reshape(shape[:-1] + (self.action_dim,))
+
+    def log_prob(
+        self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
+    ) -> torch.Tensor:
+        """log N(ũ_t; k_t + K_t x_t, Σ_t + Σ_ε), x (T, ..., n), ũ (T, ..., m) → (T, ...)."""
+        scale_tril = torch.linalg.cholesky(self.cov + noise_cov)
+        return log_density(u_total - self.means(x), scale_tril)
+
+    @property
+    def exploration_std(self) -> torch.Tensor:
+        """sqrt of the diagonal of Σ_t, shape (T, m)."""
+        return torch.diagonal(self.cov, dim1=-2, dim2=-1).sqrt()
+
+    @torch.no_grad()
+    def fit(
+        self,
+        x: torch.Tensor,
+        u_total: torch.Tensor,
+        weights: torch.Tensor,
+        noise_cov: torch.Tensor,
+    ) -> dict[str, float]:
+        """Weighted ML: least squares of ũ_t on [1, x_t], then Σ_t = Cov_w − Σ_ε, floored.
+
+        Args:
+            x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).
+        """
+        if x.shape[0] != self.horizon or u_total.shape[:2] != x.shape[:2]:
+            raise ValueError(
+                f"fit expects x (T={self.horizon}, N, n) and u_total (T, N, m) with the same N, "
+                f"got {tuple(x.shape)} and {tuple(u_total.shape)}"
+            )
+        w = weights.to(self.cov.dtype)
+        if self.feedback:
+            coef, total_cov = weighted_least_squares(x, u_total, w, self.ridge)
+            self.offset.copy_(coef[..., 0])
+            self.gain.copy_(coef[..., 1:])
+        else:
+            mean = (w[..., None] * u_total).sum(dim=1)  # (T, m)
+            residual = u_total - mean[:, None, :]
+            total_cov = (residual * w[..., None]).transpose(-1, -2) @ residual
+            self.offset.copy_(mean)
+        self.cov.copy_(project_psd(total_cov - noise_cov, self.min_std**2))
+        return {"exploration_std": float(self.exploration_std.mean())}
