@@ -1,0 +1,14 @@
+"""Control tasks: dynamics, initial states, rewards, noise and evaluation."""
+
+from pireps_torch.tasks.base import Task, control_noise_cov, resolve_dtype
+from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_integrator
+from pireps_torch.tasks.swingup import SwingUpTask
+
+__all__ = [
+    "LinearQuadraticTask",
+    "SwingUpTask",
+    "Task",
+    "control_noise_cov",
+    "double_integrator",
+    "resolve_dtype",
+]

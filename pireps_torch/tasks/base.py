@@ -1,0 +1,57 @@
+"""The `Task` protocol: dynamics, initial states, rewards, noise and evaluation in one place."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
+
+import torch
+
+from pireps_torch.dynamics import Dynamics
+from pireps_torch.validation import resolve_dtype
+
+if TYPE_CHECKING:
+    from pireps_torch.rollout import Trajectories
+
+def control_noise_cov(noise_std: float, dt: float, action_dim: int, **kw) -> torch.Tensor:
+    """Σ_ε = Σ_u / dt with Σ_u = σ_w² I (ALGORITHM.md §1), shape (m, m)."""
+    return (noise_std**2 / dt) * torch.eye(action_dim, **kw)
+
+
+@runtime_checkable
+class Task(Protocol):
+    """A finite-horizon path-integral control problem (ALGORITHM.md §1).
+
+    Attributes:
+        dynamics: the system x_{t+1} = F(x_t, ũ_t).
+        horizon: T control steps; trajectories have states x_0 … x_T.
+        temperature: λ.
+        noise_cov: Σ_ε, covariance of the per-step control noise, shape (m, m).
+        clip_command: if True the command u is saturated *before* the noise is added and the
+            dynamics does not clip (the authors' toolbox); densities are then approximate.
+        torque_limit: the symmetric command limit used when ``clip_command`` (else None).
+    """
+
+    dynamics: Dynamics
+    horizon: int
+    temperature: float
+    noise_cov: torch.Tensor
+    clip_command: bool
+    torque_limit: torch.Tensor | None
+
+    @property
+    def state_dim(self) -> int: ...
+
+    @property
+    def action_dim(self) -> int: ...
+
+    def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """x_0 ~ μ, shape (N, n)."""
+        ...
+
+    def reward(self, states: torch.Tensor) -> torch.Tensor:
+        """r_t(x_t) for t = 0 … T, states (T+1, N, n) → (T+1, N)."""
+        ...
+
+    def metrics(self, trajectories: Trajectories) -> dict[str, float]:
+        """Task-specific evaluation figures of a batch of rollouts (e.g. balance error)."""
+        ...
