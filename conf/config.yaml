@@ -1,0 +1,25 @@
+# pireps-train: the default job is step-based PI-REPS on the double-link swing-up
+# (ALGORITHM.md §5: N = 800, ε = 0.9, σ_w = √0.5, 100 iterations).
+defaults:
+  - task: double_link
+  - algorithm: pireps
+  - policy: linear_gaussian
+  - _self_
+
+seed: 0                 # training stream; evaluation uses seed + 1000003
+iterations: 100         # policy updates
+eval_every: 10          # evaluate the mean policy every k iterations (and at 0 and the end)
+eval_samples: 1000      # fresh noisy rollouts per evaluation
+checkpoint_every: 10    # write checkpoint.pt every k iterations (and at the end)
+device: cpu             # cpu | cuda | cuda:N
+dtype: float64          # float64 | float32 (rollouts and policy; the dual is always float64)
+progress: true          # tqdm progress bar
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

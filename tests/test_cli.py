@@ -1,0 +1,116 @@
+"""The command line: config composition, validation messages, one smoke run read back."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from pireps_torch.checkpoint import load_checkpoint, load_policy
+from pireps_torch.train import build
+from pireps_torch.validation import ConfigError
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml"))
+ALGORITHMS = sorted(p.stem for p in (CONF / "algorithm").glob("*.yaml"))
+POLICIES = sorted(p.stem for p in (CONF / "policy").glob("*.yaml"))
+
+
+def _compose(*overrides: str):
+    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_every_task_config_builds(task):
+    parts = build(_compose(f"task={task}"))
+    assert parts["task"].state_dim == 2 * parts["task"].action_dim or task == "linear_quadratic"
+    assert parts["policy"].horizon == parts["task"].horizon
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+@pytest.mark.parametrize("policy", POLICIES)
+def test_every_algorithm_and_policy_config_builds(algorithm, policy):
+    parts = build(_compose(f"algorithm={algorithm}", f"policy={policy}"))
+    assert parts["algorithm"].num_samples == 800
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("algorithm.kl_bound=0", "algorithm.kl_bound must be a finite number > 0, got 0"),
+        ("algorithm.kl_bound=-1", "algorithm.kl_bound must be a finite number > 0, got -1"),
+        ("algorithm.num_samples=1", "algorithm.num_samples must be an integer >= 2, got 1"),
+        ("task.dt=0", "task.dt must be a finite number > 0, got 0"),
+        ("task.dt=-0.1", "task.dt must be a finite number > 0, got -0.1"),
+        ("task.noise_std=0", "task.noise_std must be a finite number > 0"),
+        ("task.torque_limit=-5", "task.torque_limit must be a finite number > 0"),
+        ("algorithm.weighting=trajectory", "algorithm.weighting must be one of 'step', 'episode'"),
+        ("iterations=0", "iterations must be an integer >= 1, got 0"),
+        ("dtype=float16", "dtype must be one of"),
+        ("policy.init_std=0", "policy.init_std must be a finite number > 0"),
+    ],
+)
+def test_bad_values_are_named(override, message):
+    with pytest.raises(ConfigError) as info:
+        build(_compose(override))
+    assert message in str(info.value)
+
+
+def _run(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={tmp_path}", *overrides]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+
+
+def test_bad_value_stops_the_run_with_exit_code_2(tmp_path):
+    result = _run(tmp_path, "algorithm.kl_bound=-1")
+    assert result.returncode == 2
+    assert "algorithm.kl_bound must be a finite number > 0, got -1" in result.stderr + result.stdout
+    assert not (tmp_path / "checkpoint.pt").exists()
+
+
+def test_unknown_task_is_refused_with_the_options(tmp_path):
+    result = _run(tmp_path, "task=pendubot")
+    assert result.returncode != 0
+    assert "Could not find 'task/pendubot'" in result.stderr
+    assert "double_link" in result.stderr  # Hydra lists the available options
+
+
+def test_smoke_run_writes_tensorboard_metrics_and_checkpoint(tmp_path):
+    result = _run(
+        tmp_path, "iterations=3", "eval_every=2", "eval_samples=64", "algorithm.num_samples=64",
+        "task.horizon=20", "task.reward_steps=5", "progress=false", "seed=3",
+    )
+    assert result.returncode == 0, result.stderr
+    assert f"tensorboard --logdir {tmp_path / 'tb'}" in result.stdout
+
+    events = EventAccumulator(str(tmp_path / "tb"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    expected = {
+        "train/return", "train/pi_objective", "eval/return", "eval/pi_objective",
+        "eval/balance_error", "eval/success_rate", "dual/kl_mean", "dual/eta_mean",
+        "dual/ess_mean", "dual/fallbacks", "time/rollout", "time/dual", "time/fit",
+        "policy/exploration_std",
+    }
+    assert expected <= tags
+    assert [e.step for e in events.Scalars("train/return")] == [1, 2, 3]
+    assert [e.step for e in events.Scalars("eval/balance_error")] == [0, 2, 3]
+    kl = [e.value for e in events.Scalars("dual/kl_mean")]
+    assert all(abs(v - 0.9) < 1e-3 for v in kl)
+
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["status"] == "completed"
+    assert metrics["config"]["algorithm"]["kl_bound"] == 0.9
+    assert len(metrics["history"]) == 4  # iteration 0 (evaluation) and 1–3
+    assert metrics["final"]["eval/success_rate"] == pytest.approx(
+        [e.value for e in events.Scalars("eval/success_rate")][-1]
+    )
+    checkpoint = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert checkpoint["iteration"] == 3
+    assert load_policy(tmp_path).horizon == 20
