@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from pireps_torch.algorithms.pireps import PIREPS
+from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.checkpoint import save_checkpoint
 from pireps_torch.evaluation import evaluate
 from pireps_torch.logger import RunLogger
@@ -59,7 +59,7 @@ class Trainer:
         *,
         task: Task,
         policy: Policy,
-        algorithm: PIREPS,
+        algorithm: Algorithm,
         output_dir: str | os.PathLike,
         iterations: int = 100,
         eval_every: int = 10,
