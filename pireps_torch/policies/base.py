@@ -3,6 +3,22 @@
 A policy is time-indexed: one object covers t = 0 … T−1. It commands u_t ~ π_t(·|x_t); the
 system adds the control noise ε_t ~ N(0, Σ_ε), so what acts is ũ_t = u_t + ε_t and every
 density the algorithms need is that of the *total* control, π̃_t(ũ|x) (ALGORITHM.md §1).
+
+The families (``pireps_torch.policies``):
+
+- `LinearGaussianPolicy`: N(k_t + K_t x, Σ_t), one gain per step, fitted in closed form.
+- `MLPPolicy`: N(μ_θ(x, t), Σ_t), one network of the state and a time encoding shared by
+  all steps, fitted by Adam on the weighted NLL.
+- `MixturePolicy`: per step a mixture of K linear-Gaussian experts with Gaussian gates in x
+  (a joint Gaussian mixture over (x, ũ) conditioned on x), fitted by weighted EM.
+
+Writing a new family: subclass ``torch.nn.Module``, take keyword-only constructor arguments
+``horizon, state_dim, action_dim, …, dtype, device`` whose values are plain (numbers,
+strings, lists), so that a checkpoint can rebuild it (`pireps_torch.checkpoint.load_policy`)
+and a ``conf/policy/<name>.yaml`` can name them; keep every fitted quantity in parameters or
+buffers (``state_dict`` is the whole policy; register a floating tensor first, the
+checkpoint takes dtype and device from the first entry); draw randomness only from an
+explicit generator or a ``seed`` argument (`fit_generator`).
 """
 
 from __future__ import annotations
@@ -27,23 +43,41 @@ class Policy(Protocol):
     action_dim: int
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        """The mean command μ_t(x), shape (..., m) for x of shape (..., n)."""
+        """The deterministic command μ_t(x), shape (..., m) for x of shape (..., n).
+
+        What the policy commands without exploration; the evaluation of ALGORITHM.md §5 runs
+        it. For the Gaussian families it is the mean of π_t; a mixture may instead return the
+        mean of its most probable expert (the mixture's mean averages its modes).
+        """
         ...
 
     def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        """The controller a user runs: the mean command, without exploration. (..., m)."""
+        """The controller a user runs: the deterministic command `mean`, (..., m).
+
+        Example:
+            >>> x = task.initial_state(1)
+            >>> for t in range(policy.horizon):
+            ...     x = task.dynamics.step(t, x, policy.act(t, x))
+        """
         ...
 
     def sample(
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
-        """A command u_t ~ π_t(·|x) with exploration (no control noise), (..., m)."""
+        """A command u_t ~ π_t(·|x) with exploration (no control noise), (..., m).
+
+        All randomness comes from ``generator`` (the rollout passes its own).
+        """
         ...
 
     def log_prob(
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
     ) -> torch.Tensor:
         """log π̃_t(ũ_t|x_t) of the total control, for all steps at once.
+
+        The leading dimension of ``x`` and ``u_total`` is time, t = 0 … T−1 (batched: no loop
+        over steps or samples). π̃ includes the control noise: for a Gaussian family
+        N(ũ; μ_t(x), Σ_t + Σ_ε); for a mixture Σ_k g_k(x) N(ũ; μ_tk(x), Σ_tk + Σ_ε).
 
         Args:
             x: states, shape (T, ..., n).
@@ -65,7 +99,11 @@ class Policy(Protocol):
         """Weighted maximum likelihood (ALGORITHM.md §2 step 5), in place.
 
         Maximises Σ_i w_ti log π̃_t(ũ_ti|x_ti) for every t, for the density of the total
-        control, so the policy's own exploration excludes the noise the system adds.
+        control, so the policy's own exploration excludes the noise the system adds: for
+        Gaussian families the total covariance is fitted, then Σ_ε subtracted and the result
+        projected onto {Σ ⪰ min_std² I}, so it is always positive definite. Weights act as
+        sample repetition: integer weights give the fit of the repeated data. Batched over
+        steps and samples; deterministic given the policy's ``seed`` and its fit count.
 
         Args:
             x: states, shape (T, N, n).
@@ -78,6 +116,19 @@ class Policy(Protocol):
         """
         ...
 
-    def state_dict(self) -> dict[str, Any]: ...
+    def state_dict(self) -> dict[str, Any]:
+        """Every fitted quantity (tensors only): with the constructor arguments, the policy."""
+        ...
 
-    def load_state_dict(self, state_dict: dict[str, Any], strict: bool = True) -> Any: ...
+    def load_state_dict(self, state_dict: dict[str, Any], strict: bool = True) -> Any:
+        """The inverse of `state_dict`: save → load gives identical actions."""
+        ...
+
+
+def fit_generator(seed: int, fit_index: int, device: torch.device | str = "cpu") -> torch.Generator:
+    """The generator of one fit: a pure function of the policy's seed and its fit count.
+
+    So a fit is deterministic, and a policy rebuilt from a checkpoint (which stores the
+    count) continues the same stream. No global RNG state is touched.
+    """
+    return torch.Generator(device=device).manual_seed(int(seed) * 1_000_003 + int(fit_index))

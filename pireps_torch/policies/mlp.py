@@ -1,0 +1,313 @@
+"""MLP-Gaussian policy: one network of (x, t) for the mean, shared by every step (§2 step 5).
+
+π_t(u|x) = N(μ_θ(x, t), Σ_t) and the total control ũ = u + ε has density
+π̃_t(ũ|x) = N(ũ; μ_θ(x, t), Σ_t + Σ_ε). The weighted maximum-likelihood fit alternates the
+two blocks of that likelihood: Adam on the weighted Gaussian negative log-likelihood of ũ
+in μ_θ (with the total covariance of the previous fit held fixed, i.e. a weighted,
+whitened least squares), then the covariance in closed form, Cov_w(ũ − μ_θ) − Σ_ε projected
+onto {Σ ⪰ min_std² I} (the noise is added by the system, so the policy must not add it
+again).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import nn
+
+from pireps_torch.gaussian import log_density, project_psd
+from pireps_torch.policies.base import fit_generator
+from pireps_torch.validation import (
+    check_choice,
+    check_int_at_least,
+    check_non_negative,
+    check_positive,
+    check_positive_int,
+    resolve_dtype,
+)
+
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU}
+EXPLORATIONS = ("per_step", "shared")
+
+
+class MLPPolicy(nn.Module):
+    """A Gaussian policy whose mean is a small network of the state and a time encoding.
+
+    The network sees the standardised state and the Fourier features of τ = t/(T−1),
+    [τ, sin(πkτ), cos(πkτ)]_{k=1..F}, so one set of weights covers t = 0 … T−1. Its
+    output is de-standardised to the scale of ũ. The standardisations are refreshed at every
+    fit with the first and last layers re-mapped so the function is unchanged: the Adam fit
+    is warm-started from the previous iteration's network.
+
+    Args:
+        horizon: T. state_dim: n. action_dim: m.
+        hidden_sizes: widths of the hidden layers.
+        activation: "tanh", "relu", "elu" or "silu".
+        time_features: F, the number of Fourier frequencies of the time encoding.
+        exploration: "per_step" (one Σ_t per step, as the linear-Gaussian policy) or
+            "shared" (one Σ for all steps, the pooled residual covariance).
+        init_std: initial exploration std (Σ = init_std² I); the initial mean is 0.
+        min_std: eigenvalue floor of the exploration std after each fit.
+        epochs: passes of Adam over the (x_t, ũ_t) pairs per fit (an upper bound when
+            ``validation_fraction`` > 0).
+        batch_size: minibatch size; 0 means full-batch gradient steps (then integer weights
+            act exactly as repeated samples).
+        learning_rate, weight_decay: of Adam (AdamW-style decoupled decay).
+        validation_fraction: share of the pairs held out for early stopping (0: none).
+        patience: epochs without held-out improvement before stopping.
+        seed: the initial weights, minibatches and held-out splits (no global RNG).
+        dtype, device: of the parameters.
+
+    Buffers:
+        cov (T, m, m), the exploration covariance; state_shift/state_scale (n),
+        action_shift/action_scale (m), the standardisations; fit_count, fits so far.
+    """
+
+    def __init__(
+        self,
+        *,
+        horizon: int,
+        state_dim: int,
+        action_dim: int,
+        hidden_sizes: tuple[int, ...] | list[int] = (32, 32),
+        activation: str = "tanh",
+        time_features: int = 8,
+        exploration: str = "per_step",
+        init_std: float = 1.0,
+        min_std: float = 1e-3,
+        epochs: int = 5,
+        batch_size: int = 4096,
+        learning_rate: float = 3e-3,
+        weight_decay: float = 0.0,
+        validation_fraction: float = 0.0,
+        patience: int = 2,
+        seed: int = 0,
+        dtype: torch.dtype | str = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        super().__init__()
+        for name, value in (("horizon", horizon), ("state_dim", state_dim), ("action_dim", action_dim),
+                            ("epochs", epochs), ("patience", patience)):
+            check_positive_int(name, value)
+        hidden = tuple(int(h) for h in hidden_sizes)
+        for h in hidden:
+            check_positive_int("hidden_sizes", h)
+        check_choice("activation", activation, tuple(ACTIVATIONS))
+        check_choice("exploration", exploration, EXPLORATIONS)
+        check_int_at_least("time_features", time_features, 0)
+        check_int_at_least("batch_size", batch_size, 0)
+        check_int_at_least("seed", seed, 0)
+        check_positive("init_std", init_std)
+        check_positive("min_std", min_std)
+        check_positive("learning_rate", learning_rate)
+        check_non_negative("weight_decay", weight_decay)
+        if not 0.0 <= validation_fraction < 1.0:
+            raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction!r}")
+        self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
+        self.time_features, self.exploration = time_features, exploration
+        self.min_std, self.epochs, self.batch_size = float(min_std), epochs, batch_size
+        self.learning_rate, self.weight_decay = float(learning_rate), float(weight_decay)
+        self.validation_fraction, self.patience, self.seed = float(validation_fraction), patience, seed
+        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        sizes = (state_dim + 1 + 2 * time_features, *hidden, action_dim)
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(itertools.pairwise(sizes)):
+            layers.append(nn.Linear(a, b, **kw))
+            if i < len(sizes) - 2:
+                layers.append(ACTIVATIONS[activation]())
+        self.net = nn.Sequential(*layers)
+        self._init_weights(torch.Generator(device=kw["device"]).manual_seed(seed))
+        self.register_buffer("cov", (init_std**2 * torch.eye(action_dim, **kw)).expand(horizon, -1, -1).clone())
+        self.register_buffer("state_shift", torch.zeros(state_dim, **kw))
+        self.register_buffer("state_scale", torch.ones(state_dim, **kw))
+        self.register_buffer("action_shift", torch.zeros(action_dim, **kw))
+        self.register_buffer("action_scale", torch.ones(action_dim, **kw))
+        self.register_buffer("fit_count", torch.zeros((), dtype=torch.int64, device=kw["device"]))
+
+    @torch.no_grad()
+    def _init_weights(self, generator: torch.Generator) -> None:
+        """PyTorch's default Linear init, drawn from ``generator``; the last layer is 0 (μ ≡ 0)."""
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        for layer in linears[:-1]:
+            bound = 1.0 / math.sqrt(layer.in_features)
+            nn.init.uniform_(layer.weight, -bound, bound, generator=generator)
+            nn.init.uniform_(layer.bias, -bound, bound, generator=generator)
+        nn.init.zeros_(linears[-1].weight)
+        nn.init.zeros_(linears[-1].bias)
+
+    # ---------------------------------------------------------------- the density
+    def _time_encoding(self, t: torch.Tensor) -> torch.Tensor:
+        """[τ, sin(πkτ), cos(πkτ)] with τ = t/(T−1), t (...,) → (..., 1 + 2F)."""
+        tau = t.to(self.cov.dtype) / max(self.horizon - 1, 1)
+        k = torch.arange(1, self.time_features + 1, dtype=tau.dtype, device=tau.device)
+        angle = math.pi * tau[..., None] * k
+        return torch.cat([tau[..., None], torch.sin(angle), torch.cos(angle)], dim=-1)
+
+    def _forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """μ_θ(x, t) for broadcastable t (...,) and x (..., n) → (..., m)."""
+        z = (x - self.state_shift) / self.state_scale
+        time = self._time_encoding(t).expand(z.shape[:-1] + (-1,))
+        out = self.net(torch.cat([z, time], dim=-1))
+        return self.action_shift + self.action_scale * out
+
+    def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
+        """μ_θ(x, t), shape (..., m) for x of shape (..., n)."""
+        with torch.no_grad():
+            return self._forward(torch.tensor(t, device=x.device), x)
+
+    def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
+        """The mean command: the learned controller without exploration, (..., m)."""
+        return self.mean(t, x)
+
+    def means(self, x: torch.Tensor) -> torch.Tensor:
+        """μ_θ(x_t, t) for all steps in one pass, x (T, ..., n) → (T, ..., m)."""
+        t = torch.arange(x.shape[0], device=x.device).reshape((-1,) + (1,) * (x.ndim - 2))
+        return self._forward(t, x)
+
+    def sample(
+        self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """u ~ N(μ_θ(x, t), Σ_t), shape (..., m)."""
+        xi = torch.randn(
+            x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
+        )
+        return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T
+
+    def log_prob(
+        self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
+    ) -> torch.Tensor:
+        """log N(ũ_t; μ_θ(x_t, t), Σ_t + Σ_ε), x (T, ..., n), ũ (T, ..., m) → (T, ...)."""
+        with torch.no_grad():
+            return log_density(u_total - self.means(x), torch.linalg.cholesky(self.cov + noise_cov))
+
+    @property
+    def exploration_std(self) -> torch.Tensor:
+        """sqrt of the diagonal of Σ_t, shape (T, m)."""
+        return torch.diagonal(self.cov, dim1=-2, dim2=-1).sqrt()
+
+    # ---------------------------------------------------------------- the fit
+    @torch.no_grad()
+    def _restandardise(self, x: torch.Tensor, u_total: torch.Tensor, w: torch.Tensor) -> None:
+        """New input/output standardisations from the data, the network re-mapped to keep μ_θ.
+
+        The moments are weighted (w/T over all pairs), so integer weights and repeated
+        samples give the same ones. With z = (x − s)/c entering the first layer W z + b, new
+        (s', c') give the same pre-activations for W' = W diag(c'/c), b' = b + W diag(1/c)(s' − s);
+        likewise the last layer for the output map u = a + d · out.
+        """
+        flat_w = (w.reshape(-1) / w.sum())[:, None]
+
+        def moments(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            mean = (flat_w * v).sum(0)
+            return mean, (flat_w * (v - mean) ** 2).sum(0).sqrt().clamp_min(1e-6)
+
+        shift, scale = moments(x.reshape(-1, self.state_dim))
+        first = self.net[0]
+        w_x = first.weight[:, : self.state_dim]
+        first.bias += w_x @ ((shift - self.state_shift) / self.state_scale)
+        w_x *= scale / self.state_scale
+        self.state_shift.copy_(shift)
+        self.state_scale.copy_(scale)
+        a_shift, a_scale = moments(u_total.reshape(-1, self.action_dim))
+        last = self.net[-1]
+        last.bias.copy_((self.action_shift + self.action_scale * last.bias - a_shift) / a_scale)
+        last.weight *= (self.action_scale / a_scale)[:, None]
+        self.action_shift.copy_(a_shift)
+        self.action_scale.copy_(a_scale)
+
+    def _loss(
+        self, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor, whiten: torch.Tensor, w: torch.Tensor
+    ) -> torch.Tensor:
+        """Σ_i w_i |L_t⁻¹(ũ_i − μ_θ(x_i, t_i))|², the weighted NLL up to constants.
+
+        Shapes: t (B,), x (B, n), u (B, m), whiten L_t⁻¹ per pair (B, m, m), w (B,).
+        """
+        residual = u - self._forward(t, x)  # (B, m)
+        white = (whiten @ residual[..., None])[..., 0]
+        return (w * (white**2).sum(-1)).sum()
+
+    def fit(
+        self,
+        x: torch.Tensor,
+        u_total: torch.Tensor,
+        weights: torch.Tensor,
+        noise_cov: torch.Tensor,
+    ) -> dict[str, float]:
+        """Weighted ML: Adam on the whitened weighted NLL of ũ in μ_θ, then Σ_t in closed form.
+
+        Args:
+            x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).
+
+        Returns:
+            ``exploration_std`` (mean over t and m), ``fit_loss`` (weighted NLL term per step
+            after the fit), ``fit_epochs`` (epochs run).
+        """
+        T, N = x.shape[:2]
+        if T != self.horizon or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
+            raise ValueError(
+                f"fit expects x (T={self.horizon}, N, n), u_total (T, N, m), weights (T, N), got "
+                f"{tuple(x.shape)}, {tuple(u_total.shape)}, {tuple(weights.shape)}"
+            )
+        dtype = self.cov.dtype
+        x, u_total, w = x.to(dtype), u_total.to(dtype), weights.to(dtype)
+        generator = fit_generator(self.seed, int(self.fit_count), x.device)
+        self._restandardise(x, u_total, w)
+        with torch.no_grad():  # L_t⁻¹ of the current total covariance, one per pair
+            whiten = torch.linalg.inv(torch.linalg.cholesky(self.cov + noise_cov))  # (T, m, m)
+        t_all = torch.arange(T, device=x.device).repeat_interleave(N)
+        data = (t_all, x.reshape(T * N, -1), u_total.reshape(T * N, -1), whiten[t_all], w.reshape(-1) / T)
+        train, held_out = self._split(data, generator)
+        epochs = self._adam(train, held_out, generator)
+        with torch.no_grad():
+            residual = u_total - self.means(x)  # (T, N, m)
+            total = (residual * w[..., None]).transpose(-1, -2) @ residual  # Cov_w, (T, m, m)
+            if self.exploration == "shared":
+                total = total.mean(0, keepdim=True).expand_as(total)
+            self.cov.copy_(project_psd(total - noise_cov, self.min_std**2))
+            loss = float(self._loss(*data))
+            self.fit_count += 1
+        return {"exploration_std": float(self.exploration_std.mean()), "fit_loss": loss, "fit_epochs": float(epochs)}
+
+    def _split(self, data, generator):
+        """A random held-out share of the pairs (``validation_fraction``), or none."""
+        if self.validation_fraction == 0.0:
+            return data, None
+        perm = torch.randperm(data[0].shape[0], generator=generator, device=data[0].device)
+        cut = round(self.validation_fraction * perm.shape[0])
+        return tuple(d[perm[cut:]] for d in data), tuple(d[perm[:cut]] for d in data)
+
+    def _adam(self, train, held_out, generator) -> int:
+        """Adam over minibatches of ``train``; early stopping on ``held_out``. Returns epochs run."""
+        params = list(self.net.parameters())
+        optimiser = torch.optim.AdamW(params, lr=self.learning_rate, weight_decay=self.weight_decay)
+        size = train[0].shape[0]
+        batch = size if self.batch_size == 0 else min(self.batch_size, size)
+        scale = size / batch  # an unbiased estimate of the full weighted sum
+        best, best_state, stale = math.inf, None, 0
+        for epoch in range(1, self.epochs + 1):
+            order = (torch.randperm(size, generator=generator, device=train[0].device)
+                     if batch < size else None)
+            for start in range(0, size - batch + 1, batch):
+                part = train if order is None else tuple(d[order[start:start + batch]] for d in train)
+                optimiser.zero_grad(set_to_none=True)
+                loss = self._loss(*part) * scale
+                loss.backward()
+                optimiser.step()
+            if held_out is None:
+                continue
+            with torch.no_grad():
+                value = float(self._loss(*held_out))
+            if value < best - 1e-12 * abs(best):
+                best, stale = value, 0
+                best_state = [p.detach().clone() for p in params]
+            else:
+                stale += 1
+                if stale >= self.patience:
+                    break
+        if best_state is not None:
+            with torch.no_grad():
+                for p, saved in zip(params, best_state):
+                    p.copy_(saved)
+        return epoch
