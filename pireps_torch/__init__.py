@@ -2,9 +2,9 @@
 
 from pireps_torch.algorithms import PIREPS, solve_dual
 from pireps_torch.evaluation import evaluate
-from pireps_torch.policies import LinearGaussianPolicy, Policy
+from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy, Policy
 from pireps_torch.rollout import Trajectories, rollout
-from pireps_torch.tasks import LinearQuadraticTask, SwingUpTask, Task
+from pireps_torch.tasks import LinearQuadraticTask, ObstacleTask, SwingUpTask, Task
 
 __version__ = "0.1.0"
 
@@ -12,6 +12,9 @@ __all__ = [
     "PIREPS",
     "LinearGaussianPolicy",
     "LinearQuadraticTask",
+    "MLPPolicy",
+    "MixturePolicy",
+    "ObstacleTask",
     "Policy",
     "SwingUpTask",
     "Task",

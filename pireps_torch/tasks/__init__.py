@@ -1,12 +1,13 @@
 """Control tasks: dynamics, initial states, rewards, noise and evaluation."""
 
 from pireps_torch.tasks.base import Task, control_noise_cov, resolve_dtype
-from pireps_torch.tasks.bimodal import ObstacleTask as ObstacleTask
+from pireps_torch.tasks.bimodal import ObstacleTask
 from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_integrator
 from pireps_torch.tasks.swingup import SwingUpTask
 
 __all__ = [
     "LinearQuadraticTask",
+    "ObstacleTask",
     "SwingUpTask",
     "Task",
     "control_noise_cov",
