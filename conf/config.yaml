@@ -14,12 +14,19 @@ checkpoint_every: 10    # write checkpoint.pt every k iterations (and at the end
 device: cpu             # cpu | cuda | cuda:N
 dtype: float64          # float64 | float32 (rollouts and policy; the dual is always float64)
 progress: true          # tqdm progress bar
+resume: auto            # auto: continue this run's directory if it holds a checkpoint (a requeued
+                        #   cluster job, a repeated command) | <run dir>: continue that run in
+                        #   place | null: always start afresh (refuses to overwrite a checkpoint)
 
 hydra:
   run:
-    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    # resume=<run dir> continues that directory; otherwise a new one per run.
+    dir: ${pireps_run_dir:${resume},'outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}'}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    validate_config:    # checks every value before Hydra creates a directory (exit code 2)
+      _target_: pireps_torch.train.ValidateConfig

@@ -3,14 +3,24 @@
 A checkpoint never holds a pickled object, so loading one executes no code from the file.
 The policy is rebuilt from its class path, which must name a class in
 ``pireps_torch.policies``, and its keyword arguments.
+
+Algorithm state (what `Algorithm.init_state` returns and ``update`` threads through the
+iterations) is stored as plain values too (`state_to_plain`) and rebuilt on resume against
+a fresh ``init_state()`` as template (`state_from_plain`). That works by itself for a
+dataclass, a NamedTuple, a dict, a list or tuple of tensors, numbers, strings and None
+(nested as deep as wanted). Any other state type defines ``state_dict()`` (plain values)
+and ``load_state_dict(plain)`` (returns the restored state) on the state object.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import os
 import pickle
+import re
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +31,23 @@ REQUIRED_KEYS = ("format", "iteration", "policy_class", "policy_kwargs", "policy
 POLICY_PACKAGE = "pireps_torch.policies."
 
 
+CHECKPOINT_NAME = "checkpoint.pt"
+_SCALARS = (bool, int, float, str, type(None))
+
+
 class CheckpointError(RuntimeError):
     """A checkpoint file is missing, malformed, unsafe or of another format."""
+
+
+def checkpoint_file(path: str | os.PathLike) -> Path:
+    """The checkpoint of a run directory, or ``path`` itself if it names a file."""
+    path = Path(path)
+    return path / CHECKPOINT_NAME if path.is_dir() else path
+
+
+def class_path(obj: object) -> str:
+    cls = type(obj)
+    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 def save_checkpoint(
@@ -42,15 +67,15 @@ def save_checkpoint(
         iteration: iterations completed.
         extra: more plain data (config, RNG states, metrics).
     """
-    cls = type(policy)
     payload = {
         "format": FORMAT,
         "iteration": int(iteration),
-        "policy_class": f"{cls.__module__}.{cls.__qualname__}",
+        "policy_class": class_path(policy),
         "policy_kwargs": dict(policy_kwargs),
         "policy_state": policy.state_dict(),
         **(extra or {}),
     }
+    check_plain(payload, "checkpoint")  # what weights_only=True could not load is never written
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
@@ -58,13 +83,106 @@ def save_checkpoint(
     return path
 
 
+def check_plain(obj: Any, where: str) -> None:
+    """Raise `CheckpointError` unless ``obj`` is tensors, numbers, strings, None and containers."""
+    if isinstance(obj, (torch.Tensor, *_SCALARS)):
+        return
+    if isinstance(obj, Mapping):
+        for key, value in obj.items():
+            if not isinstance(key, (str, int)):
+                raise CheckpointError(f"{where} has a key of type {type(key).__name__}: {key!r}")
+            check_plain(value, f"{where}[{key!r}]")
+        return
+    if isinstance(obj, (list, tuple)) and not hasattr(obj, "_fields"):
+        for i, value in enumerate(obj):
+            check_plain(value, f"{where}[{i}]")
+        return
+    raise CheckpointError(
+        f"{where} is of type {type(obj).__module__}.{type(obj).__qualname__}, which a safe checkpoint "
+        "cannot hold (only tensors, numbers, strings, None, dicts, lists and tuples)"
+    )
+
+
+def state_to_plain(state: Any, where: str = "algorithm state") -> Any:
+    """Algorithm state as plain values (see the module docstring for what is supported)."""
+    if hasattr(state, "state_dict") and not isinstance(state, torch.Tensor):
+        plain = state.state_dict()
+        check_plain(plain, f"{where}.state_dict()")
+        return plain
+    if dataclasses.is_dataclass(state) and not isinstance(state, type):
+        names = [f.name for f in dataclasses.fields(state) if f.init]
+        return {k: state_to_plain(getattr(state, k), f"{where}.{k}") for k in names}
+    if isinstance(state, tuple) and hasattr(state, "_fields"):  # NamedTuple
+        return {k: state_to_plain(getattr(state, k), f"{where}.{k}") for k in state._fields}
+    if isinstance(state, Mapping):
+        return {k: state_to_plain(v, f"{where}[{k!r}]") for k, v in state.items()}
+    if isinstance(state, (list, tuple)):
+        return type(state)(state_to_plain(v, f"{where}[{i}]") for i, v in enumerate(state))
+    if isinstance(state, torch.Tensor):
+        return state.detach()
+    if isinstance(state, _SCALARS):
+        return state
+    raise CheckpointError(
+        f"{where} is of type {type(state).__qualname__}, which cannot be checkpointed as plain values; "
+        "give it state_dict() and load_state_dict(plain) (see pireps_torch.checkpoint)"
+    )
+
+
+def state_from_plain(
+    template: Any, plain: Any, *, device: torch.device | None = None, where: str = "algorithm state"
+) -> Any:
+    """Rebuild algorithm state from `state_to_plain`'s values, shaped like ``template``.
+
+    Args:
+        template: a fresh ``algorithm.init_state()``; it gives the types (dataclass,
+            NamedTuple, …) and the devices of its tensors. The values all come from ``plain``.
+        plain: what `state_to_plain` stored.
+        device: where tensors go that the template has no counterpart for (e.g. the entries
+            of a list that grew during training); None leaves them on the CPU.
+    """
+    if hasattr(template, "state_dict") and not isinstance(template, torch.Tensor):
+        restored = template.load_state_dict(plain)  # a new state, or None when done in place
+        return restored if isinstance(restored, type(template)) else template
+
+    def rebuild(sub_template: Any, sub_plain: Any, key: str) -> Any:
+        return state_from_plain(sub_template, sub_plain, device=device, where=f"{where}{key}")
+
+    fields = None
+    if dataclasses.is_dataclass(template) and not isinstance(template, type):
+        fields = [f.name for f in dataclasses.fields(template) if f.init]
+    elif isinstance(template, tuple) and hasattr(template, "_fields"):
+        fields = list(template._fields)
+    if fields is not None:
+        if not isinstance(plain, Mapping) or set(plain) != set(fields):
+            got = sorted(plain) if isinstance(plain, Mapping) else type(plain).__name__
+            raise CheckpointError(
+                f"{where}: the checkpoint holds {got}, {type(template).__qualname__} has {fields}"
+            )
+        values = {k: rebuild(getattr(template, k), plain[k], f".{k}") for k in fields}
+        return type(template)(**values)
+    if isinstance(plain, Mapping):
+        sub = template if isinstance(template, Mapping) else {}
+        return {k: rebuild(sub.get(k), v, f"[{k!r}]") for k, v in plain.items()}
+    if isinstance(plain, (list, tuple)):
+        sub = list(template) if isinstance(template, (list, tuple)) else []
+        items = [rebuild(sub[i] if i < len(sub) else None, v, f"[{i}]") for i, v in enumerate(plain)]
+        return type(plain)(items)
+    if isinstance(plain, torch.Tensor):
+        target = template.device if isinstance(template, torch.Tensor) else device
+        return plain if target is None else plain.to(device=target)
+    return plain
+
+
 def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load and validate a checkpoint with ``torch.load(..., weights_only=True)``.
+
+    Args:
+        path: the file, or a run directory holding ``checkpoint.pt``.
 
     Raises:
         CheckpointError: naming the file and what is wrong with it.
     """
-    path = Path(path)
+    path = checkpoint_file(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     if not zipfile.is_zipfile(path):
@@ -72,9 +190,12 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
+        found = re.search(r"WeightsUnpickler error: ([^\n]*?)(?:\. Please|$)", str(err), re.MULTILINE)
+        what = found.group(1) if found else str(err).splitlines()[0][:200]
         raise CheckpointError(
-            f"checkpoint {path} was refused: it holds objects other than tensors and plain "
-            f"containers, and loading it could run code ({err.__class__.__name__}: {str(err)[:200]})"
+            f"checkpoint {path} was refused: it holds a pickled object, not only tensors and plain "
+            f"containers ({what}); loading it could run code from the file. Open it with "
+            "torch.load(..., weights_only=False) only if you trust where it came from"
         ) from err
     except Exception as err:  # truncated, not a torch file, …
         raise CheckpointError(f"checkpoint {path} could not be read: {err}") from err
@@ -95,9 +216,7 @@ def load_policy(path: str | os.PathLike, *, map_location: str | torch.device = "
         >>> policy = load_policy("outputs/2026-12-13/10-00-00")
         >>> u = policy.act(t, x)
     """
-    path = Path(path)
-    if path.is_dir():
-        path = path / "checkpoint.pt"
+    path = checkpoint_file(path)
     payload = load_checkpoint(path, map_location=map_location)
     target = payload["policy_class"]
     if not (isinstance(target, str) and target.startswith(POLICY_PACKAGE)):

@@ -2,27 +2,56 @@
 
 Hydra composes ``conf/`` (task, algorithm, policy, experiment groups) and this module
 instantiates the components and hands them to the plain-Python `Trainer`.
+
+Before Hydra creates a run directory, the `ValidateConfig` callback (``hydra.callbacks`` in
+``conf/config.yaml``) builds every part of the run, and of every job of a multirun, and stops
+with exit code 2 on the first bad value: nothing is written for a config that cannot run.
+Exit codes: 0 done, 2 invalid configuration, 3 training failed on a numerical fault (the last
+good checkpoint is kept), 130 interrupted (Ctrl-C; ``resume=<run dir>`` continues). In a
+multirun a failing job raises instead, so Hydra records it and goes on with the other jobs.
 """
 
 from __future__ import annotations
 
+import copy
+import inspect
 import logging
+import re
 import sys
+from pathlib import Path
 from typing import Any
 
 import hydra
-import torch
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.errors import InstantiationException
-from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from hydra.utils import get_class, instantiate
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tqdm import tqdm
 
+from pireps_torch.checkpoint import checkpoint_file
 from pireps_torch.tasks.base import resolve_dtype
-from pireps_torch.trainer import Trainer, TrainingFailed
-from pireps_torch.validation import ConfigError, check_int_at_least, check_positive_int
+from pireps_torch.trainer import Trainer, TrainingFailed, check_compatible
+from pireps_torch.validation import (
+    ConfigError,
+    check_bool,
+    check_device,
+    check_int_at_least,
+    check_positive_int,
+)
 
 log = logging.getLogger("pireps_torch")
+
+RESUME_AUTO = "auto"
+BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
+
+
+def _check_resume(value: Any) -> None:
+    if value is not None and not (isinstance(value, str) and value):
+        raise ConfigError(f"resume must be null, 'auto' or a run directory, got {value!r}")
+
 
 TOP_LEVEL_CHECKS = {
     "iterations": lambda v: check_positive_int("iterations", v),
@@ -30,18 +59,19 @@ TOP_LEVEL_CHECKS = {
     "eval_samples": lambda v: check_int_at_least("eval_samples", v, 1),
     "checkpoint_every": lambda v: check_positive_int("checkpoint_every", v),
     "seed": lambda v: check_int_at_least("seed", v, 0),
+    "progress": lambda v: check_bool("progress", v),
+    "resume": _check_resume,
 }
 
 
-def _check_device(device: str) -> None:
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as err:
-        raise ConfigError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}") from err
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device={device!r} but CUDA is not available here; use device=cpu")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ConfigError(f"device={device!r} but only {torch.cuda.device_count()} CUDA devices exist")
+def _run_dir(resume: Any, default: str) -> str:
+    """``hydra.run.dir``: the run being continued (``resume=<run dir>``), else ``default``."""
+    if isinstance(resume, str) and resume not in ("", RESUME_AUTO):
+        return resume
+    return default
+
+
+OmegaConf.register_new_resolver("pireps_run_dir", _run_dir, replace=True)
 
 
 def _build(group: str, node: DictConfig, **kwargs: Any) -> Any:
@@ -50,41 +80,124 @@ def _build(group: str, node: DictConfig, **kwargs: Any) -> Any:
         return instantiate(node, **kwargs)
     except InstantiationException as err:
         cause = err.__cause__
-        if isinstance(cause, (ValueError, TypeError)):
+        if isinstance(cause, TypeError):
+            raise ConfigError(_explain_type_error(group, node, cause)) from cause
+        if isinstance(cause, ValueError):
             raise ConfigError(f"{group}.{cause}") from cause
-        raise ConfigError(f"{group}: {err}") from err
+        if isinstance(cause, ImportError):
+            last = str(cause).strip().splitlines()[-1]
+            raise ConfigError(f"{group}._target_={node._target_!r} cannot be imported: {last}") from cause
+        raise ConfigError(f"{group}: {cause or err}") from err
+
+
+def _explain_type_error(group: str, node: DictConfig, err: TypeError) -> str:
+    """``unexpected keyword argument 'x'`` → ``group.x is not a setting of …; allowed: …``."""
+    try:
+        params = inspect.signature(get_class(node._target_)).parameters
+    except Exception:  # not a class, or not importable: keep Python's words
+        return f"{group}: {err}"
+    named = [p for p in params.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    allowed = ", ".join(p.name for p in named if p.name != "self")
+    unexpected = re.search(r"unexpected keyword argument '(\w+)'", str(err))
+    if unexpected:
+        return f"{group}.{unexpected.group(1)} is not a setting of {node._target_}; allowed: {allowed}"
+    missing = re.findall(r"'(\w+)'", str(err)) if "missing" in str(err) else []
+    if missing:
+        return f"{group}.{missing[0]} is required by {node._target_} and not set"
+    return f"{group}: {err}"
 
 
 def build(cfg: DictConfig) -> dict[str, Any]:
-    """Check the top-level values and instantiate task, policy and algorithm (cheap, no I/O)."""
+    """Check the top-level values and instantiate task, policy and algorithm (cheap, no I/O).
+
+    Raises:
+        ConfigError: naming the key, the value and what is allowed.
+    """
     for key, check in TOP_LEVEL_CHECKS.items():
-        check(cfg[key])
+        check(cfg.get(key))
     try:
         resolve_dtype(cfg.dtype)
     except ValueError as err:
         raise ConfigError(str(err)) from err
-    _check_device(cfg.device)
+    check_device("device", cfg.device)
+    for group in ("task", "policy"):  # a group may be given its own dtype or device
+        if cfg[group].get("device") is not None:
+            check_device(f"{group}.device", cfg[group].device)
+        if cfg[group].get("dtype") is not None:
+            try:
+                resolve_dtype(cfg[group].dtype)
+            except ValueError as err:
+                raise ConfigError(f"{group}.{err}") from err
     task = _build("task", cfg.task)
+    dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
+    for key, value in dims.items():
+        given = cfg.policy.get(key)
+        if given is not None and given != value:
+            raise ConfigError(
+                f"policy.{key}={given!r} does not fit the task, whose {key} is {value}; "
+                f"leave policy.{key} unset, the policy takes it from the task"
+            )
     policy_kwargs = {
         k: v for k, v in OmegaConf.to_container(cfg.policy, resolve=True).items()
         if k not in ("_target_", "dtype", "device")
     }
-    dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
     policy_kwargs.update(dims)
     policy = _build("policy", cfg.policy, **dims)
     algorithm = _build("algorithm", cfg.algorithm)
+    check_compatible(task=task, policy=policy, algorithm=algorithm)
     return {"task": task, "policy": policy, "algorithm": algorithm, "policy_kwargs": policy_kwargs}
+
+
+def resume_point(cfg: DictConfig, output_dir: Path) -> Path | None:
+    """The checkpoint this run continues: ``resume=<run dir>``'s; with ``resume=auto`` the
+    output directory's own, if it holds one (a requeued cluster job, a repeated command);
+    with ``resume=null`` none.
+    """
+    resume = cfg.get("resume")
+    if resume is None:
+        return None
+    if resume == RESUME_AUTO:
+        own = output_dir / "checkpoint.pt"
+        return own if own.exists() else None
+    path = Path(resume)
+    if not path.exists():
+        raise ConfigError(f"resume={resume!r}: no such run directory or checkpoint")
+    point = checkpoint_file(path)
+    if not point.is_file():
+        raise ConfigError(f"resume={resume!r}: {point} does not exist (that run wrote no checkpoint)")
+    return point
+
+
+def make_trainer(cfg: DictConfig, output_dir: str | Path) -> Trainer:
+    """The `Trainer` a composed config describes, writing to ``output_dir``."""
+    output_dir = Path(output_dir)
+    return Trainer(
+        **build(cfg), output_dir=output_dir, iterations=cfg.iterations, eval_every=cfg.eval_every,
+        eval_samples=cfg.eval_samples, checkpoint_every=cfg.checkpoint_every, seed=cfg.seed,
+        config=OmegaConf.to_container(cfg, resolve=True), resume_from=resume_point(cfg, output_dir),
+    )
+
+
+def validate(cfg: DictConfig, output_dir: str | Path | None = None) -> None:
+    """Every check a run makes before it writes anything; with ``output_dir``, also the
+    resume point (or that a fresh run would not overwrite a checkpoint there).
+
+    Raises:
+        ConfigError: the first bad value.
+    """
+    if output_dir is None:
+        build(cfg)
+    else:
+        make_trainer(cfg, output_dir).check()
 
 
 def run(cfg: DictConfig) -> dict[str, Any]:
     """Build everything from a composed config and train; returns the run summary."""
-    parts = build(cfg)
     output_dir = HydraConfig.get().runtime.output_dir
-    trainer = Trainer(
-        **parts, output_dir=output_dir, iterations=cfg.iterations, eval_every=cfg.eval_every,
-        eval_samples=cfg.eval_samples, checkpoint_every=cfg.checkpoint_every, seed=cfg.seed,
-        config=OmegaConf.to_container(cfg, resolve=True),
-    )
+    resume = cfg.get("resume")
+    if HydraConfig.get().mode == RunMode.MULTIRUN and resume not in (None, RESUME_AUTO):
+        raise ConfigError(_MULTIRUN_RESUME.format(resume))
+    trainer = make_trainer(cfg, output_dir)
     bar = tqdm(total=cfg.iterations, desc="PI-REPS", disable=not cfg.progress, dynamic_ncols=True)
     shown: dict[str, float] = {}
 
@@ -94,15 +207,24 @@ def run(cfg: DictConfig) -> dict[str, Any]:
                 shown[key.split("/")[1]] = metrics[key]
         shown["return"] = metrics["train/return"]
         bar.set_postfix({k: f"{v:.4g}" for k, v in shown.items()}, refresh=False)
-        bar.update(1)
+        bar.update(iteration - bar.n)
 
     try:
         summary = trainer.run(callback=progress)
     finally:
         bar.close()
-    final = summary["final"]
-    lines = [f"finished {cfg.iterations} iterations in {summary['wall_time_s']:.1f} s"]
-    lines += [f"  {k}: {v:.6g}" for k, v in final.items() if not k.startswith("eval/time")]
+    resumed = summary["resumed_from"]
+    if not resumed:
+        first = f"finished {cfg.iterations} iterations in {summary['wall_time_s']:.1f} s"
+    elif resumed[-1] == cfg.iterations:
+        first = f"nothing to do: the run was already complete at iteration {cfg.iterations}"
+    else:
+        first = (
+            f"finished iterations {resumed[-1] + 1}–{cfg.iterations} (resumed from iteration "
+            f"{resumed[-1]}) in {summary['wall_time_s']:.1f} s"
+        )
+    lines = [first]
+    lines += [f"  {k}: {v:.6g}" for k, v in summary["final"].items() if not k.startswith("eval/time")]
     lines += [
         f"  outputs: {output_dir} (metrics.json, checkpoint.pt)",
         f"  tensorboard --logdir {summary['tensorboard_dir']}",
@@ -111,16 +233,93 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     return summary
 
 
+_MULTIRUN_RESUME = (
+    "resume={!r} continues one run and cannot be swept; in a multirun leave resume=auto "
+    "(each job continues its own directory when it holds a checkpoint) and repeat the command "
+    "with the same hydra.sweep.dir"
+)
+
+
+def _job_config(config: DictConfig) -> DictConfig:
+    """The config a job sees: without the ``hydra`` node (as Hydra's run_job makes it)."""
+    job = copy.deepcopy(config)
+    with open_dict(job):
+        job.pop("hydra", None)
+    return job
+
+
+def _validate_or_exit(config: DictConfig, output_dir: Path | None, where: str = "") -> None:
+    try:
+        validate(_job_config(config), output_dir)
+    except ConfigError as err:
+        print(f"invalid configuration{where}: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _sweep_jobs(config: DictConfig) -> list[list[str]] | None:
+    """Every job's overrides of a basic-sweeper multirun (None for other sweepers)."""
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if OmegaConf.select(config, "hydra.sweeper._target_") != BASIC_SWEEPER:
+        return None
+    params = OmegaConf.select(config, "hydra.sweeper.params") or {}
+    arguments = [f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task)
+    parser = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader())
+    overrides = parser.parse_overrides(arguments)
+    return [list(job) for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+
+
+class ValidateConfig(Callback):
+    """Hydra callback: validate before Hydra creates any directory (exit code 2 if bad).
+
+    A single run is checked in full, resume point included, before its run directory
+    exists. A multirun with the basic sweeper composes and checks every job before the
+    first one starts, naming the job that fails; with another sweeper, the base config.
+    """
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        output_dir = Path(str(OmegaConf.select(config, "hydra.run.dir")))
+        _validate_or_exit(config, output_dir)
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        resume = OmegaConf.select(config, "resume")
+        if resume not in (None, RESUME_AUTO):
+            print(f"invalid configuration: {_MULTIRUN_RESUME.format(resume)}", file=sys.stderr)
+            sys.exit(2)
+        jobs = _sweep_jobs(config)
+        if jobs is None:
+            _validate_or_exit(config, None)
+            return
+        loader = GlobalHydra.instance().config_loader()
+        shared = set.intersection(*(set(job) for job in jobs)) if jobs else set()
+        for number, overrides in enumerate(jobs):
+            job = loader.load_sweep_config(config, overrides)
+            swept = " ".join(o for o in overrides if o not in shared)
+            _validate_or_exit(job, None, f" in job {number} ({swept})")
+
+
 @hydra.main(version_base="1.3", config_path="pkg://pireps_torch.conf", config_name="config")
 def _hydra_main(cfg: DictConfig) -> None:
+    multirun = HydraConfig.get().mode == RunMode.MULTIRUN
     try:
         run(cfg)
     except ConfigError as err:
         log.error("invalid configuration: %s", err)
+        if multirun:  # let Hydra record this job as failed and go on with the others
+            raise
         sys.exit(2)
     except TrainingFailed as err:
         log.error("training failed: %s", err)
+        if multirun:
+            raise
         sys.exit(3)
+    except KeyboardInterrupt:
+        output_dir = HydraConfig.get().runtime.output_dir
+        log.error("interrupted; the last checkpoint is kept: continue with resume=%s", output_dir)
+        if multirun:
+            raise
+        sys.exit(130)
 
 
 def main() -> None:

@@ -39,6 +39,43 @@ def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise ConfigError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
 
 
+def check_bool(name: str, value: bool) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+
+
+DEVICE_TYPES = ("cpu", "cuda", "mps")
+
+
+def check_device(name: str, value: str | torch.device) -> torch.device:
+    """The device ``value`` names, if this machine has it; else a `ConfigError` saying why."""
+    allowed = "'cpu', 'cuda', 'cuda:N' or 'mps'"
+    if not isinstance(value, (str, torch.device)):
+        raise ConfigError(f"{name} must be {allowed}, got {value!r}")
+    try:
+        device = torch.device(value)
+    except RuntimeError as err:
+        raise ConfigError(f"{name} must be {allowed}, got {value!r}") from err
+    if device.type not in DEVICE_TYPES:
+        raise ConfigError(f"{name} must be {allowed}, got {value!r}")
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            build = "a CUDA build" if torch.backends.cuda.is_built() else "a CPU-only build"
+            raise ConfigError(
+                f"{name}={value!r} but no CUDA device is available here (torch {torch.__version__}, "
+                f"{build}); use {name}=cpu"
+            )
+        if device.index is not None and device.index >= count:
+            raise ConfigError(
+                f"{name}={value!r} but this machine has {count} CUDA device(s): "
+                f"{', '.join(f'cuda:{i}' for i in range(count))}"
+            )
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"{name}={value!r} but MPS is not available here; use {name}=cpu")
+    return device
+
+
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_module
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -54,6 +55,38 @@ def test_every_algorithm_and_policy_config_builds(algorithm, policy):
         ("iterations=0", "iterations must be an integer >= 1, got 0"),
         ("dtype=float16", "dtype must be one of"),
         ("policy.init_std=0", "policy.init_std must be a finite number > 0"),
+        ("iterations=1.5", "iterations must be an integer >= 1, got 1.5"),
+        ("task.horizon=abc", "task.horizon must be an integer >= 1, got 'abc'"),
+        ("task.num_links=2.5", "task.num_links must be an integer >= 1, got 2.5"),
+        ("task.reward_steps=100", "task.reward_steps must be <= horizon + 1 = 71, got 100"),
+        ("progress=maybe", "progress must be true or false, got 'maybe'"),
+        ("resume=true", "resume must be null, 'auto' or a run directory, got True"),
+        ("device=tpu", "device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got 'tpu'"),
+        ("device=cuda:x", "device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got 'cuda:x'"),
+        ("task.device=meta", "task.device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got 'meta'"),
+        ("task.dtype=int8", "task.dtype must be one of ['float32', 'float64'], got 'int8'"),
+        (
+            "+algorithm.klbound=0.5",
+            "algorithm.klbound is not a setting of pireps_torch.algorithms.PIREPS; allowed: num_samples, kl_bound,",
+        ),
+        ("~task.num_links", "task.num_links is required by pireps_torch.tasks.SwingUpTask and not set"),
+        (
+            "policy._target_=pireps_torch.policies.Nope",
+            "policy._target_='pireps_torch.policies.Nope' cannot be imported",
+        ),
+        (
+            "+policy.horizon=50",
+            "policy.horizon=50 does not fit the task, whose horizon is 70; leave policy.horizon unset",
+        ),
+        (
+            "+policy.state_dim=3",
+            "policy.state_dim=3 does not fit the task, whose state_dim is 4",
+        ),
+        (
+            "policy.dtype=float32",
+            "the policy is torch.float32 on cpu but the task is torch.float64 on cpu; "
+            "policy.dtype/policy.device must match task.dtype/task.device",
+        ),
     ],
 )
 def test_bad_values_are_named(override, message):
@@ -62,16 +95,37 @@ def test_bad_values_are_named(override, message):
     assert message in str(info.value)
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_a_device_this_machine_lacks_is_refused():
+    with pytest.raises(ConfigError, match="device='cuda' but no CUDA device is available here"):
+        build(_compose("device=cuda"))
+    with pytest.raises(ConfigError, match="policy.device='cuda:1' but no CUDA device is available"):
+        build(_compose("policy.device=cuda:1"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_cuda_index_past_the_last_device_is_refused():
+    count = torch.cuda.device_count()
+    with pytest.raises(ConfigError, match=f"device='cuda:{count}' but this machine has {count} CUDA device"):
+        build(_compose(f"device=cuda:{count}"))
+
+
 def _run(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={tmp_path}", *overrides]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
 
 
-def test_bad_value_stops_the_run_with_exit_code_2(tmp_path):
-    result = _run(tmp_path, "algorithm.kl_bound=-1")
+def test_bad_value_stops_the_run_with_exit_code_2_writing_nothing(tmp_path):
+    """Validated before Hydra creates anything: the run directory gets no .hydra/, no log,
+    and what was in it before stays."""
+    run_dir = tmp_path / "existing"
+    run_dir.mkdir()
+    (run_dir / "notes.txt").write_text("mine")
+    result = _run(run_dir, "algorithm.kl_bound=-1")
     assert result.returncode == 2
-    assert "algorithm.kl_bound must be a finite number > 0, got -1" in result.stderr + result.stdout
-    assert not (tmp_path / "checkpoint.pt").exists()
+    assert "invalid configuration: algorithm.kl_bound must be a finite number > 0, got -1" in result.stderr
+    assert sorted(p.name for p in run_dir.iterdir()) == ["notes.txt"]
+    assert (run_dir / "notes.txt").read_text() == "mine"
 
 
 def test_unknown_task_is_refused_with_the_options(tmp_path):
