@@ -227,8 +227,9 @@ def load_policy(path: str | os.PathLike, *, map_location: str | torch.device = "
         raise CheckpointError(f"checkpoint {path}: policy_class {target!r} is not a policy class")
     state = payload["policy_state"]
     kwargs = dict(payload["policy_kwargs"])
-    first = next(iter(state.values()), None)
-    if isinstance(first, torch.Tensor):
+    # dtype and device from the first floating tensor (an integer counter must not decide them)
+    first = next((v for v in state.values() if isinstance(v, torch.Tensor) and v.is_floating_point()), None)
+    if first is not None:
         kwargs.update(dtype=first.dtype, device=first.device)
     policy = cls(**kwargs)
     try:
