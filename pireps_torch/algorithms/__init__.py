@@ -3,17 +3,22 @@
 from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.algorithms.dual import DualSolution, solve_dual
 from pireps_torch.algorithms.features import quadratic_features, standardize, state_features
-from pireps_torch.algorithms.pireps import PIREPS, PIREPSState
+from pireps_torch.algorithms.pi2 import PI2, PI2State, pi2_weights
+from pireps_torch.algorithms.pireps import PIREPS, PIREPSState, weighted_ml_update
 from pireps_torch.algorithms.values import path_values
 
 __all__ = [
     "Algorithm",
+    "PI2",
+    "PI2State",
     "PIREPS",
     "DualSolution",
     "PIREPSState",
     "path_values",
+    "pi2_weights",
     "quadratic_features",
     "solve_dual",
     "standardize",
     "state_features",
+    "weighted_ml_update",
 ]

@@ -129,15 +129,30 @@ class PIREPS:
         start = time.perf_counter()
         result, state = self.weights(trajectories, task.temperature, state)
         dual_time = time.perf_counter() - start
-        start = time.perf_counter()
-        dtype = trajectories.states.dtype
-        fit_metrics = policy.fit(
-            trajectories.states[:-1], trajectories.controls, result.weights.to(dtype), task.noise_cov
-        )
-        metrics = {
-            **result.metrics,
-            **{f"policy/{k}": v for k, v in fit_metrics.items()},
-            "time/dual": dual_time,
-            "time/fit": time.perf_counter() - start,
-        }
-        return state, metrics
+        fit_metrics = weighted_ml_update(task, policy, trajectories, result.weights)
+        return state, {**result.metrics, **fit_metrics, "time/dual": dual_time}
+
+
+def weighted_ml_update(
+    task: Task, policy: Policy, trajectories: Trajectories, weights: torch.Tensor
+) -> dict[str, float]:
+    """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (ALGORITHM.md §2 step 5).
+
+    The fit every weighting shares: PI-REPS, PI² with feedback and open-loop PI control differ
+    only in ``weights`` (and the open-loop policy's K_t ≡ 0).
+
+    Args:
+        weights: normalised per step, shape (T, N).
+
+    Returns:
+        ``policy/…`` metrics of the fit and ``time/fit``.
+    """
+    start = time.perf_counter()
+    dtype = trajectories.states.dtype
+    fit_metrics = policy.fit(
+        trajectories.states[:-1], trajectories.controls, weights.to(dtype), task.noise_cov
+    )
+    return {
+        **{f"policy/{k}": v for k, v in fit_metrics.items()},
+        "time/fit": time.perf_counter() - start,
+    }

@@ -1,0 +1,19 @@
+# @package _global_
+# Fig. 1a: the four methods on the double-link swing-up at equal samples (N = 800):
+# PI-REPS, PI-REPS without features, PI² / PoWER with feedback, iterative PI control open loop.
+# Full protocol (4 methods × 10 seeds × 100 iterations):  pireps-train +experiment=fig1a
+# Quick (3 seeds):                                        pireps-train +experiment=quick/fig1a
+# Plot:  python tools/plot_experiment.py multirun/fig1a/<date_time>
+iterations: 100
+eval_every: 5
+progress: false
+hydra:
+  mode: MULTIRUN
+  sweep:
+    dir: multirun/fig1a/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      # A method is an algorithm and its policy (experiment/method/*.yaml): the open-loop
+      # baseline needs the policy without feedback.
+      +experiment/method: pireps,pireps_no_features,pi2_feedback,pi2_open_loop
+      seed: range(0,10)

@@ -1,0 +1,146 @@
+"""The figure experiments: every sweep composes and builds, one runs, the plot and render tools draw."""
+
+from __future__ import annotations
+
+import importlib.util
+import itertools
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.override_parser.overrides_parser import OverridesParser
+
+from pireps_torch.policies import LinearGaussianPolicy
+from pireps_torch.render import figure_to_rgb, swing_up_figure, swing_up_image
+from pireps_torch.tasks import SwingUpTask
+from pireps_torch.train import build
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("fig*.yaml"))
+QUICK = sorted(f"quick/{p.stem}" for p in (ROOT / "conf" / "experiment" / "quick").glob("*.yaml"))
+
+
+def _tool(name: str):
+    """Import tools/<name>.py (not a package) to call its ``main`` in-process."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def _compose(*overrides: str, hydra: bool = False):
+    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides), return_hydra_config=hydra)
+
+
+def _sweep(experiment: str) -> dict[str, list[str]]:
+    """The swept values of an experiment, as Hydra's sweeper expands them."""
+    cfg = _compose(f"+experiment={experiment}", hydra=True)
+    assert str(cfg.hydra.mode) == "RunMode.MULTIRUN"
+    parser = OverridesParser.create()
+    params = cfg.hydra.sweeper.params
+    return {
+        key: [str(v) for v in parser.parse_override(f"{key}={value}").sweep_string_iterator()]
+        for key, value in params.items()
+    }
+
+
+def test_there_is_a_quick_variant_of_every_figure():
+    assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig5"]
+    assert QUICK == [f"quick/{e}" for e in EXPERIMENTS]
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS + QUICK)
+def test_every_job_of_every_sweep_composes_and_builds(experiment):
+    sweep = _sweep(experiment)
+    seeds = sweep.pop("seed")
+    assert len(seeds) == (3 if experiment.startswith("quick/") else 10)
+    for values in itertools.product(*sweep.values()):
+        overrides = [f"+experiment={experiment}", *(f"{k}={v}" for k, v in zip(sweep, values))]
+        cfg = _compose(*overrides, "seed=0")
+        parts = build(cfg)
+        assert cfg.progress is False
+        if experiment.endswith("fig5"):
+            assert parts["task"].num_links == 4
+
+
+def test_the_sweeps_vary_what_the_figures_vary():
+    assert _sweep("fig1a")["+experiment/method"] == ["pireps", "pireps_no_features", "pi2_feedback", "pi2_open_loop"]
+    assert _sweep("fig4a")["task.noise_std"] == ["0.025", "0.05", "0.1", "0.25", "0.5", "0.7071067811865476"]
+    assert _sweep("fig5")["algorithm.num_samples"] == ["500", "800", "1500"]
+    assert _compose("+experiment=fig5").iterations == 400
+    assert _compose("+experiment=fig1a").iterations == 100
+    noise_only = _compose("+experiment=fig3b", "policy.init_std=0.001")
+    assert build(noise_only)["policy"].exploration_std.max() <= 1e-3 + 1e-12
+
+
+def _fake_sweep(root: Path) -> None:
+    """Two curves (ε = 0.3, 0.9) × two seeds, metrics.json only, evaluations at 0, 5, 10."""
+    for job, (eps, seed) in enumerate(itertools.product(("0.3", "0.9"), ("0", "1"))):
+        path = root / str(job)
+        (path / ".hydra").mkdir(parents=True)
+        (path / ".hydra" / "overrides.yaml").write_text(
+            f"- algorithm.kl_bound={eps}\n- seed={seed}\n- +experiment=quick/fig3a\n"
+        )
+        offset = float(job)
+        history = [
+            {"iteration": it, "train/samples": 100.0 * it, "eval/return": -1000.0 * (10 - it) - offset,
+             "eval/balance_error": 1.0 / (1 + it), "eval/success_rate": it / 10}
+            for it in (0, 5, 10)
+        ]
+        (path / "metrics.json").write_text(
+            json.dumps({"config": {"seed": int(seed)}, "status": "completed", "history": history})
+        )
+
+
+def test_plot_tool_draws_a_fake_sweep(tmp_path, capsys):
+    _fake_sweep(tmp_path)
+    assert _tool("plot_experiment").main([str(tmp_path), "--x", "both"]) == 0
+    for suffix in (".png", ".pdf", ".md", ".json"):
+        assert (tmp_path / f"plot{suffix}").stat().st_size > 0
+    rows = json.loads((tmp_path / "plot.json").read_text())
+    assert [r["curve"] for r in rows] == ["ε=0.3", "ε=0.9"]
+    # ε = 0.3 holds jobs 0 and 1: final returns −0 − 0 and −0 − 1.
+    mean, se = rows[0]["eval/return"]
+    assert mean == pytest.approx(-0.5) and se == pytest.approx(np.std([0.0, 1.0], ddof=1) / np.sqrt(2))
+    assert rows[1]["iterations_to_success"] == [5, 5]  # success rate 0.5 first at iteration 5
+    assert "| ε=0.9 | 2 | 10 |" in capsys.readouterr().out
+
+
+def test_render_draws_the_arm_at_successive_steps():
+    task = SwingUpTask(num_links=2)
+    policy = LinearGaussianPolicy(horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim)
+    fig = swing_up_figure(task, policy, generator=torch.Generator().manual_seed(0), dpi=50)
+    assert [ax.get_title() for ax in fig.axes] == ["(a) time steps 1 to 25", "(b) time steps 36 to 70"]
+    assert len(fig.axes[0].lines) == 2 * 25 + 1  # links and joints per step, and the base
+    image = swing_up_image(task, policy, generator=torch.Generator().manual_seed(0), dpi=50)
+    assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+    assert image.min() < 100  # something was drawn on the white canvas
+    assert figure_to_rgb(fig).shape == image.shape
+
+
+def test_one_quick_sweep_runs_and_its_outputs_plot_and_render(tmp_path):
+    """The real pipeline at toy size: a multirun of the fig1a sweep (one seed), plot, render."""
+    sweep = tmp_path / "sweep"
+    cmd = [
+        sys.executable, "-m", "pireps_torch.train", "+experiment=quick/fig1a", "hydra.sweeper.params.seed=0",
+        "iterations=2", "eval_every=1", "algorithm.num_samples=30", "eval_samples=10",
+        f"hydra.sweep.dir={sweep}",
+    ]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    jobs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert len(jobs) == 4 and all((j / "checkpoint.pt").is_file() for j in jobs)
+    assert _tool("plot_experiment").main([str(sweep)]) == 0
+    rows = json.loads((sweep / "plot.json").read_text())  # read from the TensorBoard events
+    assert [r["curve"] for r in rows] == ["PI-REPS", "No features", "PI² feedback", "PI² open loop"]
+    assert all(r["iterations"] == 2 for r in rows)
+    args = [str(jobs[-1]), "--gif", "--out", str(tmp_path / "arm.png"), "--dpi", "40"]
+    assert _tool("render_policy").main(args) == 0
+    assert (tmp_path / "arm.png").stat().st_size > 0 and (tmp_path / "arm.gif").stat().st_size > 0
