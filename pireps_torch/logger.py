@@ -70,6 +70,12 @@ class RunLogger:
         writer.add_summary(experiment)
         writer.add_summary(session_start)
 
+    def log_image(self, tag: str, image: Any, step: int) -> None:
+        """An RGB image (H, W, 3), uint8, e.g. the rendered swing-up of the final policy."""
+        if tag.split("/", 1)[0] not in TAG_GROUPS:
+            raise ValueError(f"tag {tag!r} must start with one of {TAG_GROUPS}")
+        self.writer.add_image(tag, image, step, dataformats="HWC")
+
     def write_json(self, name: str, payload: dict[str, Any]) -> Path:
         """Atomically write ``payload`` (plus the history) to ``log_dir/name``."""
         path = self.log_dir / name

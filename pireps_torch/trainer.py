@@ -28,6 +28,7 @@ from pireps_torch.checkpoint import (
 from pireps_torch.evaluation import evaluate
 from pireps_torch.logger import RunLogger, flatten_config
 from pireps_torch.policies.base import Policy
+from pireps_torch.render import can_render, swing_up_image
 from pireps_torch.rollout import Trajectories, rollout
 from pireps_torch.tasks.base import Task
 from pireps_torch.validation import ConfigError, check_int_at_least, check_positive_int
@@ -36,6 +37,8 @@ log = logging.getLogger(__name__)
 
 # Evaluation draws from its own stream, far from any training seed's.
 EVAL_SEED_OFFSET = 1_000_003
+# The picture of the final policy draws from its own stream too.
+RENDER_SEED_OFFSET = 2_000_003
 # Settings a resumed run may change: none of them touches the training stream.
 RESUMABLE_KEYS = (
     "iterations", "eval_every", "eval_samples", "checkpoint_every", "progress", "resume",
@@ -409,6 +412,11 @@ class Trainer:
                     callback(iteration, metrics)
             if self._checkpoint_iteration != self.iterations:  # resumed at the end already
                 self._checkpoint(pos, logger, summary, time.perf_counter() - start)
+            if can_render(self.task):  # the swing-up of the final policy, as in Fig. 2 and 6
+                image = swing_up_image(
+                    self.task, self.policy, generator=self._generator(self.seed + RENDER_SEED_OFFSET)
+                )
+                logger.log_image("eval/swing_up", image, self.iterations)
             summary["status"] = "completed"
         except TrainingFailed as err:
             summary.update(status="failed", failed_iteration=err.iteration, error=str(err))

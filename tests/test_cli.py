@@ -146,6 +146,7 @@ def test_smoke_run_writes_tensorboard_metrics_and_checkpoint(tmp_path):
     events = EventAccumulator(str(tmp_path / "tb"))
     events.Reload()
     tags = set(events.Tags()["scalars"])
+    assert "eval/swing_up" in events.Tags()["images"]  # the final policy drawn as in Fig. 2
     expected = {
         "train/return", "train/pi_objective", "eval/return", "eval/pi_objective",
         "eval/balance_error", "eval/success_rate", "dual/kl_mean", "dual/eta_mean",
