@@ -7,6 +7,11 @@ import math
 import torch
 
 
+# Up to this many dimensions the Mahalanobis term is summed column by column: a few passes
+# over the residuals instead of a triangular solve with millions of right-hand sides.
+_COLUMNWISE_MAX_DIM = 4
+
+
 def log_density(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
     """log N(r; 0, L Lᵀ) for a residual r = y − mean.
 
@@ -19,19 +24,41 @@ def log_density(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tenso
         shape (B, ...).
     """
     m = residual.shape[-1]
-    if scale_tril.ndim == 2:
+    batched = scale_tril.ndim != 2
+    if batched:
+        batch = residual.shape[0]
+        log_det = torch.log(torch.diagonal(scale_tril, dim1=-2, dim2=-1)).sum(dim=-1)
+        log_det = log_det.reshape((batch,) + (1,) * (residual.ndim - 2))
+    else:
+        log_det = torch.log(torch.diagonal(scale_tril)).sum()
+    if m <= _COLUMNWISE_MAX_DIM:
+        maha = _mahalanobis_columnwise(residual, scale_tril)
+    elif not batched:
         flat = residual.reshape(-1, m).T  # (m, M)
         white = torch.linalg.solve_triangular(scale_tril, flat, upper=False)
         maha = (white**2).sum(dim=0).reshape(residual.shape[:-1])
-        log_det = torch.log(torch.diagonal(scale_tril)).sum()
     else:
-        batch = residual.shape[0]
         flat = residual.reshape(batch, -1, m).transpose(-1, -2)  # (B, m, M)
         white = torch.linalg.solve_triangular(scale_tril, flat, upper=False)
         maha = (white**2).sum(dim=-2).reshape(residual.shape[:-1])
-        log_det = torch.log(torch.diagonal(scale_tril, dim1=-2, dim2=-1)).sum(dim=-1)
-        log_det = log_det.reshape((batch,) + (1,) * (residual.ndim - 2))
-    return -0.5 * maha - log_det - 0.5 * m * math.log(2 * math.pi)
+    return torch.sub(-0.5 * maha, log_det + 0.5 * m * math.log(2 * math.pi))
+
+
+def _mahalanobis_columnwise(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
+    """|L⁻¹ r|² with the small inverse factor applied one residual column at a time."""
+    m = residual.shape[-1]
+    eye = torch.eye(m, dtype=scale_tril.dtype, device=scale_tril.device)
+    inverse = torch.linalg.solve_triangular(scale_tril, eye.expand_as(scale_tril), upper=False)
+    # Entries of L⁻¹ broadcast against the residual columns (B, ...) when L is batched.
+    shape = (residual.shape[0],) + (1,) * (residual.ndim - 2) if scale_tril.ndim != 2 else ()
+    cols = residual.unbind(-1)
+    maha = None
+    for i in range(m):
+        white = cols[0] * inverse[..., i, 0].reshape(shape)
+        for j in range(1, i + 1):
+            white = torch.addcmul(white, cols[j], inverse[..., i, j].reshape(shape))
+        maha = white.square() if maha is None else torch.addcmul(maha, white, white)
+    return maha
 
 
 def project_psd(cov: torch.Tensor, min_eigenvalue: float) -> torch.Tensor:

@@ -89,13 +89,16 @@ def rollout(
             applied = torch.maximum(torch.minimum(u, limit), -limit) + noise[t]
         x = dynamics.step(t, x, applied)
         states[t + 1] = x
-    finite = torch.isfinite(states).flatten(1).all(dim=-1)
-    if not finite.all():
-        first = int((~finite).nonzero()[0])
-        raise RolloutDiverged(
-            f"rollout produced NaN/Inf states first at step {first} of {horizon} "
-            f"({int((~torch.isfinite(states[first])).any(-1).sum())} of {num_samples} samples)"
-        )
+    # One reduction finds out whether anything diverged (a NaN or Inf anywhere makes the
+    # sum non-finite); only then is the first bad step located.
+    if not bool(torch.isfinite(states.sum())):
+        finite = torch.isfinite(states).flatten(1).all(dim=-1)
+        if not finite.all():
+            first = int((~finite).nonzero()[0])
+            raise RolloutDiverged(
+                f"rollout produced NaN/Inf states first at step {first} of {horizon} "
+                f"({int((~torch.isfinite(states[first])).any(-1).sum())} of {num_samples} samples)"
+            )
     controls = commands + noise
     log_uc = log_density(controls, noise_tril)
     if deterministic:  # π̃ = N(μ, Σ_ε): the total control minus the mean is the noise

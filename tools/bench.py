@@ -1,26 +1,87 @@
-"""Benchmarks: rollout throughput and the seconds per phase of one PI-REPS iteration.
+"""Benchmark suite: rollouts beside MuJoCo, the dual beside scipy and LBFGS, iterations, scaling.
 
-    python tools/bench.py [--device cpu|cuda] [--dtype float64|float32] [--repeats 3]
+    python tools/bench.py                       # everything, CPU, about 10 minutes on 2 cores
+    python tools/bench.py --quick               # N = 800 only, no LBFGS / training / 1e5 rows
+    python tools/bench.py --sections rollout,dual --device cuda
+    python tools/bench.py --cold-compile        # a fresh inductor cache: first-ever compile cost
 
-Prints simulated control steps per second (and integrator substeps per second) for the
-double and quad link at N = 800, T = 70, and rollout / dual / fit seconds of one step-based
-PI-REPS iteration on the double link. Timings take the median of ``--repeats`` runs after
-one warm-up run.
+Sections (each prints a Markdown table; docs/performance.md collects them):
+
+- ``rollout``: control steps per second of a full `rollout` (policy, noise, densities, rewards)
+  for the double and quad link at the default integrator (semi-implicit Euler, 10 substeps),
+  T = 70, N = 800 and 80 000, float32 and float64, eager and ``torch.compile``d, beside
+  ``mujoco.rollout`` (2 threads) of the same discrete map (tools/mujoco_reference.py) under
+  the same controls, with the largest state difference of the two trajectories. Compile
+  seconds are the first call's extra time, reported beside the steady-state figures.
+- ``dual``: all T = 70 step duals of one double-link iteration at N = 800 (14 features): ours
+  (batched Newton), ``torch.optim.LBFGS`` per step (ours, ``solver="lbfgs"``), and scipy's
+  L-BFGS-B per step on the plain (θ, η) dual with an analytic gradient, as the numpy REPS
+  codes do; worst |KL − ε| and worst feature error of each.
+- ``iteration``: seconds per phase of one step-based PI-REPS iteration, double link, N = 800.
+- ``train``: wall time of the default ``pireps-train`` run (100 iterations, evaluations,
+  logging, checkpoints), eager and with ``task.compile=true`` (compile time included).
+- ``scaling``: iteration time and peak memory against N (1e2 … 1e5, double link) and against
+  the number of links (2, 4, 7; N = 800), each point in a fresh process.
+
+mujoco and scipy are needed only for the reference rows (``pip install -e '.[bench]'``);
+without them those rows say so. Timings are medians of ``--repeats`` runs after a warm-up.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
 import platform
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-import torch
+HORIZON = 70
+SECTIONS = ("rollout", "dual", "iteration", "train", "scaling")
 
-from pireps_torch.algorithms import PIREPS
-from pireps_torch.policies import LinearGaussianPolicy
-from pireps_torch.rollout import rollout
-from pireps_torch.tasks import SwingUpTask
+
+def _preparse() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--sections", default=",".join(SECTIONS))
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled rows")
+    parser.add_argument("--cold-compile", action="store_true", help="fresh inductor cache")
+    parser.add_argument(
+        "--scaling-samples", default="100,1000,10000,100000", help="N of the scaling rows"
+    )
+    parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one scaling point
+    return parser.parse_args()
+
+
+ARGS = _preparse()
+if ARGS.cold_compile and ARGS.child is None:
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="inductor-cold-")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402  (after the cache directory is chosen)
+
+from pireps_torch.algorithms import PIREPS  # noqa: E402
+from pireps_torch.algorithms.dual import solve_dual  # noqa: E402
+from pireps_torch.algorithms.features import state_features  # noqa: E402
+from pireps_torch.algorithms.values import path_values  # noqa: E402
+from pireps_torch.policies import LinearGaussianPolicy  # noqa: E402
+from pireps_torch.rollout import rollout  # noqa: E402
+from pireps_torch.tasks import SwingUpTask  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+# ----------------------------------------------------------------------------- helpers
 
 
 def _sync(device: str) -> None:
@@ -28,20 +89,23 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _timed(fn, repeats: int, device: str) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
-        fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+def _clock(fn, device: str) -> tuple[float, object]:
+    _sync(device)
+    start = time.perf_counter()
+    out = fn()
+    _sync(device)
+    return time.perf_counter() - start, out
 
 
-def _setup(num_links: int, device: str, dtype: str):
-    task = SwingUpTask(num_links=num_links, torque_limit=10.0 * num_links / 2, device=device, dtype=dtype)
+def _median_time(fn, repeats: int, device: str) -> float:
+    return statistics.median(_clock(fn, device)[0] for _ in range(repeats))
+
+
+def _setup(num_links: int, device: str, dtype: str, compile: bool = False):
+    task = SwingUpTask(
+        num_links=num_links, torque_limit=5.0 * num_links, device=device, dtype=dtype,
+        compile=compile,
+    )
     policy = LinearGaussianPolicy(
         horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim,
         device=device, dtype=dtype,
@@ -49,57 +113,363 @@ def _setup(num_links: int, device: str, dtype: str):
     return task, policy
 
 
-def bench_rollouts(num_samples: int, repeats: int, device: str, dtype: str) -> None:
-    print(f"\nrollout throughput (N = {num_samples}, T = 70, semi-implicit Euler, 10 substeps)")
-    print(f"{'task':<12}{'seconds':>10}{'control steps/s':>18}{'substeps/s':>14}")
-    for name, links in (("double link", 2), ("quad link", 4)):
-        task, policy = _setup(links, device, dtype)
-        gen = torch.Generator(device=device).manual_seed(0)
-        seconds = _timed(lambda: rollout(task, policy, num_samples, generator=gen), repeats, device)
-        steps = num_samples * task.horizon
-        print(f"{name:<12}{seconds:>10.4f}{steps / seconds:>18,.0f}{steps * 10 / seconds:>14,.0f}")
+def _table(header: list[str], rows: list[list[str]]) -> None:
+    print("| " + " | ".join(header) + " |")
+    print("|" + "|".join("---" for _ in header) + "|")
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+    print(flush=True)
 
 
-def bench_iteration(num_samples: int, repeats: int, device: str, dtype: str) -> None:
-    print(f"\none step-based PI-REPS iteration, double link, N = {num_samples} (seconds per phase)")
-    task, policy = _setup(2, device, dtype)
+def _rate(value: float) -> str:
+    return f"{value / 1e6:.2f} M" if value >= 1e6 else f"{value / 1e3:.0f} k"
+
+
+def _machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    load = "n/a" if not hasattr(os, "getloadavg") else "%.2f %.2f %.2f" % os.getloadavg()
+    return (
+        f"torch {torch.__version__}, Python {platform.python_version()}, {model}, "
+        f"{os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load}"
+    )
+
+
+# ----------------------------------------------------------------------------- rollouts
+
+
+def _mujoco(num_links: int):
+    try:
+        from mujoco_reference import MujocoChain
+
+        return MujocoChain(num_links=num_links, dt=0.066, torque_limit=5.0 * num_links, nthread=2)
+    except ImportError:
+        return None
+
+
+def bench_rollouts(device: str, repeats: int, quick: bool, compiled: bool) -> None:
+    sizes = (800,) if quick else (800, 80_000)
+    print(f"## Rollouts (T = {HORIZON}, semi-implicit Euler, 10 substeps, device {device})\n")
+    rows, compile_rows = [], []
+    for links in (2, 4):
+        name = {2: "double", 4: "quad"}[links]
+        chain = _mujoco(links)
+        for num in sizes:
+            # The reference: our float64 controls and x_0, replayed open loop by MuJoCo.
+            task, policy = _setup(links, device, "float64")
+            traj = rollout(task, policy, num, generator=torch.Generator(device=device).manual_seed(0))
+            x0, controls = traj.states[0].cpu().numpy(), traj.controls.cpu().numpy()
+            mj_rate, agree = None, "n/a"
+            if chain is not None:
+                # Chunks of 10 000 rollouts keep MuJoCo's per-substep output (N, 700, nstate)
+                # to a few hundred MB; the inputs are prepared before the clock starts.
+                chunks = [slice(i, i + 10_000) for i in range(0, num, 10_000)]
+                inputs = [(chain.initial_states(x0[c]), chain.controls(controls[:, c]))
+                          for c in chunks]
+                chain.run(inputs[0][0][:8], inputs[0][1][:8])  # warm the thread pool
+                seconds = []
+                for _ in range(1 if num > 10_000 else repeats):
+                    start = time.perf_counter()
+                    parts = [chain.states(chain.run(*inp), x0[c]) for inp, c in zip(inputs, chunks)]
+                    seconds.append(time.perf_counter() - start)
+                del inputs
+                reference = torch.from_numpy(np.concatenate(parts, axis=1))  # (T+1, N, 2n)
+                mj_rate = num * HORIZON / statistics.median(seconds)
+                agree = f"{float((reference - traj.states.cpu()).abs().max()):.1e}"
+                rows.append([name, f"{num:,}", "float64", "mujoco.rollout (2 threads)",
+                             _rate(mj_rate), "1.0×", "–"])
+            for dtype in ("float32", "float64"):
+                for fused in (False, True) if compiled else (False,):
+                    task, policy = _setup(links, device, dtype, compile=fused)
+                    gen = torch.Generator(device=device).manual_seed(1)
+                    first, _ = _clock(lambda: rollout(task, policy, num, generator=gen), device)
+                    steady = _median_time(
+                        lambda: rollout(task, policy, num, generator=gen), repeats, device
+                    )
+                    rate = num * HORIZON / steady
+                    # Agreement with MuJoCo of this dtype's dynamics under the same controls.
+                    if chain is not None:
+                        ours = task.dynamics
+                        x = traj.states[0].to(ours.dtype)
+                        worst = 0.0
+                        for t in range(HORIZON):
+                            x = ours.step(t, x, traj.controls[t].to(ours.dtype))
+                            worst = max(worst, float((x.double().cpu() - reference[t + 1]).abs().max()))
+                        agree = f"{worst:.1e}"
+                    label = "ours, torch.compile" if fused else "ours, eager"
+                    ratio = "–" if mj_rate is None else f"{rate / mj_rate:.1f}×"
+                    rows.append([name, f"{num:,}", dtype, label, _rate(rate), ratio, agree])
+                    if not fused:
+                        eager_s = steady
+                    else:
+                        saved = eager_s - steady
+                        even = f"{(first - steady) / saved:.0f}" if saved > 0 else "never"
+                        compile_rows.append([name, f"{num:,}", dtype, f"{first - steady:.1f}",
+                                             f"{eager_s:.3f}", f"{steady:.3f}", even])
+    _table(["chain", "N", "dtype", "simulator", "control steps/s", "vs MuJoCo",
+            "max |Δx| vs MuJoCo"], rows)
+    if compile_rows:
+        print("torch.compile: the first rollout's extra seconds (batches below "
+              "8192 and from 8192 on compile separately), and after how many rollouts the "
+              "compiled dynamics have paid for it:\n")
+        _table(["chain", "N", "dtype", "compile s", "eager rollout s", "compiled rollout s",
+                "break-even rollouts"], compile_rows)
+
+
+# ----------------------------------------------------------------------------- duals
+
+
+def _iteration_duals(device: str, num_samples: int = 800, warmup: int = 5):
+    """Values (T, N) and standardised features (T, N, d) of a mid-training double-link iteration."""
+    task, policy = _setup(2, device, "float64")
     algorithm = PIREPS(num_samples=num_samples)
     gen = torch.Generator(device=device).manual_seed(0)
     state = algorithm.init_state()
-    # Train a few iterations first so the duals look like mid-training ones.
-    for _ in range(5):
-        state, _ = algorithm.update(task, policy, rollout(task, policy, num_samples, generator=gen), state)
-    phases: dict[str, list[float]] = {"rollout": [], "dual": [], "fit": [], "total": []}
-    for _ in range(repeats):
-        _sync(device)
-        start = time.perf_counter()
+    for _ in range(warmup):
         traj = rollout(task, policy, num_samples, generator=gen)
-        _sync(device)
-        rolled = time.perf_counter()
-        state, metrics = algorithm.update(task, policy, traj, state)
-        _sync(device)
-        phases["rollout"].append(rolled - start)
+        state, _ = algorithm.update(task, policy, traj, state)
+    traj = rollout(task, policy, num_samples, generator=gen)
+    values = path_values(traj, task.temperature)
+    features = state_features(traj.states[:-1].to(torch.float64))
+    return values, features, algorithm.kl_bound
+
+
+def _identity_errors(weights: torch.Tensor, features: torch.Tensor, kl_bound: float, active):
+    """Worst |KL − ε| over the active problems and worst standardised feature error."""
+    n = weights.shape[-1]
+    kl = (weights * torch.log(weights * n).nan_to_num(neginf=0.0)).sum(-1)
+    kl_error = (kl - kl_bound).abs()
+    kl_error = torch.where(active, kl_error, (kl - kl_bound).clamp_min(0))
+    mean = features.mean(dim=1)
+    std = features.std(dim=1, correction=0)
+    std = torch.where(std > 0, std, torch.ones_like(std))
+    feat = (((weights[:, :, None] * features).sum(1) - mean) / std).abs().amax(-1)
+    return float(kl_error.max()), float(feat.max())
+
+
+def _scipy_duals(values: torch.Tensor, features: torch.Tensor, kl_bound: float) -> torch.Tensor:
+    """The plain (θ, η) dual per step with scipy L-BFGS-B and its analytic gradient."""
+    import numpy as np
+    from scipy.optimize import minimize
+    from scipy.special import logsumexp
+
+    weights = []
+    for a, phi in zip(values.cpu().numpy(), features.cpu().numpy()):
+        n, d = phi.shape
+        phi_hat = phi.mean(0)
+
+        def dual(x, a=a, phi=phi, phi_hat=phi_hat, n=n, d=d):
+            theta, v = x[:d], 1.0 + x[d]
+            z = (a - phi @ theta) / v
+            lse = logsumexp(z) - math.log(n)
+            w = np.exp(z - logsumexp(z))
+            g = v * lse + x[d] * kl_bound + theta @ phi_hat
+            grad = np.concatenate([phi_hat - w @ phi, [lse + kl_bound - w @ z]])
+            return g, grad
+
+        x0 = np.concatenate([np.zeros(d), [1.0]])
+        bounds = [(None, None)] * d + [(0.0, None)]
+        res = minimize(dual, x0, jac=True, method="L-BFGS-B", bounds=bounds)
+        theta, v = res.x[:d], 1.0 + res.x[d]
+        z = (a - phi @ theta) / v
+        weights.append(np.exp(z - logsumexp(z)))
+    return torch.tensor(np.stack(weights), dtype=torch.float64)
+
+
+def bench_dual(device: str, repeats: int, quick: bool) -> None:
+    values, features, eps = _iteration_duals(device)
+    horizon, num, dim = features.shape
+    print(f"## The {horizon} step duals of one double-link iteration "
+          f"(N = {num}, {dim} features, |A| up to {float(values.abs().max()):.1e}, float64)\n")
+    rows = []
+    seconds = _median_time(lambda: solve_dual(values, features, kl_bound=eps), repeats, device)
+    sol = solve_dual(values, features, kl_bound=eps)
+    kl_err, feat_err = _identity_errors(sol.weights, features, eps, sol.bound_active)
+    rows.append(["ours: batched Newton (default)", f"{seconds:.3f}", "1×", f"{kl_err:.1e}",
+                 f"{feat_err:.1e}", f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}"])
+    ours = seconds
+    try:
+        seconds, weights = _clock(lambda: _scipy_duals(values, features, eps), "cpu")
+        kl_err, feat_err = _identity_errors(weights, features.cpu(), eps, sol.bound_active.cpu())
+        rows.append(["scipy L-BFGS-B per step, plain (θ, η), analytic gradient",
+                     f"{seconds:.2f}", f"{seconds / ours:.0f}×", f"{kl_err:.1e}",
+                     f"{feat_err:.1e}", "–"])
+    except ImportError:
+        rows.append(["scipy L-BFGS-B per step", "scipy not installed", "", "", "", ""])
+    if not quick:
+        seconds, sol = _clock(  # the default budget of 200 iterations per step
+            lambda: solve_dual(values, features, kl_bound=eps, solver="lbfgs"), device
+        )
+        kl_err, feat_err = _identity_errors(sol.weights, features, eps, sol.bound_active)
+        rows.append(["torch.optim.LBFGS per step (ours, solver=lbfgs, after its fallbacks)", f"{seconds:.2f}",
+                     f"{seconds / ours:.0f}×", f"{kl_err:.1e}", f"{feat_err:.1e}",
+                     f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}"])
+    _table(["solver", "seconds for all", "vs ours", "worst |KL − ε|", "worst feature error",
+            "max iterations, fallbacks"], rows)
+
+
+# ----------------------------------------------------------------------------- iterations
+
+
+def _iteration_phases(task, policy, num: int, repeats: int, device: str, warmup: int = 3):
+    """Median seconds of rollout, dual, fit and the whole of one iteration, and the last metrics."""
+    algorithm = PIREPS(num_samples=num)
+    gen = torch.Generator(device=device).manual_seed(0)
+    state = algorithm.init_state()
+    for _ in range(warmup):
+        state, _ = algorithm.update(task, policy, rollout(task, policy, num, generator=gen), state)
+    phases: dict[str, list[float]] = {"rollout": [], "dual": [], "fit": [], "total": []}
+    metrics: dict[str, float] = {}
+    for _ in range(repeats):
+        seconds, traj = _clock(lambda: rollout(task, policy, num, generator=gen), device)
+        update, (state, metrics) = _clock(lambda: algorithm.update(task, policy, traj, state), device)
+        phases["rollout"].append(seconds)
         phases["dual"].append(metrics["time/dual"])
         phases["fit"].append(metrics["time/fit"])
-        phases["total"].append(time.perf_counter() - start)
-    for name, values in phases.items():
-        print(f"  {name:<8}{statistics.median(values):>10.4f} s")
-    print(f"  dual: worst |KL - eps| {metrics['dual/kl_error_max']:.1e}, "
-          f"worst feature error {metrics['dual/feature_error_max']:.1e}, "
-          f"max Newton iterations {metrics['dual/iterations_max']:.0f}, fallbacks {metrics['dual/fallbacks']:.0f}")
+        phases["total"].append(seconds + update)
+    return {k: statistics.median(v) for k, v in phases.items()}, metrics
+
+
+def bench_iteration(device: str, repeats: int, compiled: bool) -> None:
+    print("## One step-based PI-REPS iteration, double link, N = 800 (seconds)\n")
+    rows = []
+    for fused in (False, True) if compiled else (False,):
+        task, policy = _setup(2, device, "float64", compile=fused)
+        compile_s, _ = _clock(lambda: rollout(task, policy, 8, generator=torch.Generator(device=device)), device)
+        phases, m = _iteration_phases(task, policy, 800, max(repeats, 5), device)
+        rows.append(["torch.compile" if fused else "eager (default)"]
+                    + [f"{phases[k]:.4f}" for k in ("rollout", "dual", "fit", "total")]
+                    + [f"{m['dual/kl_error_max']:.0e} / {m['dual/feature_error_max']:.0e}",
+                       f"{compile_s:.1f}" if fused else "–"])
+    _table(["dynamics", "rollout", "dual", "fit", "total", "dual |KL−ε| / feature error",
+            "compile s (once)"], rows)
+
+
+def bench_train(device: str, compiled: bool) -> None:
+    print("## The default training run: `pireps-train` (100 iterations, 11 evaluations of 1000 "
+          "rollouts, TensorBoard, checkpoints), wall time of the whole process\n")
+    rows = []
+    for fused in (False, True) if compiled else (False,):
+        with tempfile.TemporaryDirectory() as out:
+            cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={out}",
+                   "progress=false", f"device={device}"]
+            if fused:
+                cmd.append("task.compile=true")
+            start = time.perf_counter()
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            seconds = time.perf_counter() - start
+            result = "failed"
+            if done.returncode == 0 and (Path(out) / "metrics.json").exists():
+                final = json.loads((Path(out) / "metrics.json").read_text()).get("final", {})
+                result = (f"balance error {final.get('eval/balance_error', float('nan')):.3f} rad, "
+                          f"success {100 * final.get('eval/success_rate', float('nan')):.1f}%")
+        rows.append(["task.compile=true (compile included)" if fused else "eager (default)",
+                     f"{seconds:.1f}", result])
+    _table(["run", "wall s", "final evaluation"], rows)
+
+
+# ----------------------------------------------------------------------------- scaling
+
+
+def _memory_mb(field: str) -> float:
+    """VmRSS (now) or VmHWM (peak) of this process in MiB; unlike ru_maxrss, VmHWM starts
+    afresh at exec, so a child does not inherit its parent's peak."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _child(spec: str) -> None:
+    """One scaling point in this fresh process: prints its JSON line."""
+    num, links, device, dtype, fused = spec.split(":")
+    num, links = int(num), int(links)
+    task, policy = _setup(links, device, dtype, compile=fused == "1")
+    rollout(task, policy, 8, generator=torch.Generator(device=device))  # compile, if at all
+    if device.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    base = _memory_mb("VmRSS")
+    repeats = 3 if num <= 10_000 else 1
+    phases, _ = _iteration_phases(task, policy, num, repeats, device, warmup=1)
+    peak = _memory_mb("VmHWM")
+    cuda = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
+    print(json.dumps({**phases, "base_mb": base, "peak_mb": peak, "cuda_peak_mb": cuda}))
+
+
+def _point(num: int, links: int, device: str, dtype: str = "float64", fused: bool = False):
+    spec = f"{num}:{links}:{device}:{dtype}:{int(fused)}"
+    done = subprocess.run(
+        [sys.executable, __file__, "--child", spec], capture_output=True, text=True
+    )
+    if done.returncode != 0:
+        return None
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def bench_scaling(device: str, samples: list[int]) -> None:
+    print("## Scaling: one iteration against N (double link) and links (N = 800), "
+          "each point in a fresh process\n")
+    rows, first = [], None
+    for num in samples:
+        r = _point(num, 2, device)
+        if r is None:
+            rows.append([f"{num:,}", "2", "failed", "", "", "", "", ""])
+            continue
+        first = first or (num, r["total"])
+        per = r["total"] / num * 1e6
+        mem = f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"
+        if r["cuda_peak_mb"] is not None:
+            mem += f", GPU {r['cuda_peak_mb']:.0f}"
+        rows.append([f"{num:,}", "2", f"{r['total']:.3f}", f"{r['rollout']:.3f}",
+                     f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{per:.1f}", mem])
+    for links in (4, 7):
+        r = _point(800, links, device)
+        if r is None:
+            rows.append(["800", str(links), "failed", "", "", "", "", ""])
+            continue
+        rows.append(["800", str(links), f"{r['total']:.3f}", f"{r['rollout']:.3f}",
+                     f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{r['total'] / 800 * 1e6:.1f}",
+                     f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"])
+    _table(["N", "links", "iteration s", "rollout", "dual", "fit", "µs per sample",
+            "peak RSS MB (over the process's start)"], rows)
+
+
+# ----------------------------------------------------------------------------- main
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--dtype", default="float64", choices=["float64", "float32"])
-    parser.add_argument("--samples", type=int, default=800)
-    parser.add_argument("--repeats", type=int, default=3)
-    args = parser.parse_args()
-    print(f"pireps_torch benchmark: torch {torch.__version__}, {platform.processor() or platform.machine()}, "
-          f"{torch.get_num_threads()} threads, device {args.device}, {args.dtype}")
-    bench_rollouts(args.samples, args.repeats, args.device, args.dtype)
-    bench_iteration(args.samples, args.repeats, args.device, args.dtype)
+    if ARGS.child is not None:
+        _child(ARGS.child)
+        return
+    sections = [s for s in ARGS.sections.split(",") if s]
+    unknown = set(sections) - set(SECTIONS)
+    if unknown:
+        raise SystemExit(f"unknown sections {sorted(unknown)}; choose from {SECTIONS}")
+    compiled = not ARGS.no_compile
+    print(f"pireps_torch benchmark: {_machine()}, device {ARGS.device}"
+          + (", cold inductor cache" if ARGS.cold_compile else "") + "\n", flush=True)
+    start = time.perf_counter()
+    if "rollout" in sections:
+        bench_rollouts(ARGS.device, ARGS.repeats, ARGS.quick, compiled)
+    if "dual" in sections:
+        bench_dual(ARGS.device, ARGS.repeats, ARGS.quick)
+    if "iteration" in sections:
+        bench_iteration(ARGS.device, ARGS.repeats, compiled)
+    if "train" in sections and not ARGS.quick:
+        bench_train(ARGS.device, compiled)
+    if "scaling" in sections:
+        samples = [int(s) for s in ARGS.scaling_samples.split(",")]
+        bench_scaling(ARGS.device, [s for s in samples if s <= 10_000] if ARGS.quick else samples)
+    print(f"suite: {time.perf_counter() - start:.0f} s; {_machine()}")
 
 
 if __name__ == "__main__":

@@ -19,5 +19,6 @@ initial_angle_spread: 0.05
 initial_velocity_spread: 0.1
 success_threshold: 0.15
 clip_command: false
+compile: false            # true: torch.compile the dynamics' substep loop (pays for large N, docs/performance.md)
 dtype: ${dtype}
 device: ${device}

@@ -75,10 +75,30 @@ class _Problem:
     centred: torch.Tensor  # (B, N, d) the given features minus their mean
     feature_std: torch.Tensor  # (B, d)
     kl_bound: float
+    # (B, N, k+2) the rows [φ, Ā, 1]: one weighted Gram matrix of it holds every moment the
+    # Newton step needs; phi and abar are views into it when _prepare built it.
+    design: torch.Tensor | None = None
 
     @property
     def beta_min(self) -> torch.Tensor:
         return torch.log(1e-10 / self.scale)
+
+    def augmented(self) -> torch.Tensor:
+        """The design rows [φ, Ā, 1], shape (B, N, k+2)."""
+        if self.design is not None:
+            return self.design
+        return torch.cat([self.phi, self.abar[..., None], torch.ones_like(self.abar)[..., None]], -1)
+
+    def select(self, index: torch.Tensor | slice) -> _Problem:
+        """The sub-batch of problems ``index`` (a slice keeps views, a LongTensor copies)."""
+        design = None if self.design is None else self.design[index]
+        k = self.phi.shape[-1]
+        return _Problem(
+            self.abar[index] if design is None else design[..., k],
+            self.scale[index],
+            self.phi[index] if design is None else design[..., :k],
+            self.centred[index], self.feature_std[index], self.kl_bound, design,
+        )
 
 
 def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: float) -> _Problem:
@@ -90,7 +110,7 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
     if not kl_bound > 0:
         raise ValueError(f"kl_bound must be > 0, got {kl_bound}")
     values = values.to(torch.float64)
-    bad = ~torch.isfinite(values).all(dim=-1)
+    bad = ~_all_finite(values)
     if bad.any():
         raise ValueError(f"values contain NaN or Inf in problems {bad.nonzero().flatten().tolist()}")
     if features is None:
@@ -100,7 +120,7 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
             f"features must have shape (B, N, d) = ({batch}, {n}, d), got {tuple(features.shape)}"
         )
     features = features.to(torch.float64)
-    bad = ~torch.isfinite(features).flatten(1).all(dim=-1)
+    bad = ~_all_finite(features.flatten(1))
     if bad.any():
         raise ValueError(f"features contain NaN or Inf in problems {bad.nonzero().flatten().tolist()}")
 
@@ -117,10 +137,25 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
     residual = values - (phi @ fit).squeeze(-1)
     top = residual.max(dim=-1, keepdim=True).values
     scale = residual.std(dim=-1, correction=0)
-    degenerate = ~(scale > 1e-300)  # nothing left to explain: uniform weights are optimal
+    # Nothing left to explain, up to the round-off of the fit (e.g. A exactly quadratic in x,
+    # or |A| ~ 1e12 explained by a feature): uniform weights are optimal. A residual at
+    # round-off level would otherwise be blown up to unit spread and weigh noise.
+    spread = (values - values.mean(dim=-1, keepdim=True)).abs().amax(dim=-1)
+    noise_floor = 32 * torch.finfo(torch.float64).eps * math.sqrt(phi.shape[-1] + 1) * spread
+    degenerate = ~(scale > torch.clamp(noise_floor, min=1e-300))
     scale = torch.where(degenerate, torch.ones_like(scale), scale)
-    abar = (residual - top) / scale[:, None]
-    return _Problem(abar, scale, phi, centred, feature_std, kl_bound)
+    abar = torch.where(degenerate[:, None], 0.0, (residual - top) / scale[:, None])
+    k = phi.shape[-1]
+    design = torch.cat([phi, abar[..., None], torch.ones_like(abar)[..., None]], dim=-1)
+    return _Problem(design[..., k], scale, design[..., :k], centred, feature_std, kl_bound, design)
+
+
+def _all_finite(x: torch.Tensor) -> torch.Tensor:
+    """Whether each row (B, M) is finite, from one min/max pass (NaN and ±Inf show there)."""
+    if x.shape[-1] == 0:
+        return torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+    low, high = torch.aminmax(x, dim=-1)
+    return torch.isfinite(low) & torch.isfinite(high)
 
 
 def _whiten(centred: torch.Tensor, cov: torch.Tensor, feature_std: torch.Tensor) -> torch.Tensor:
@@ -162,23 +197,38 @@ def _derivatives(p: _Problem, theta: torch.Tensor, beta: torch.Tensor):
         grad (B, k+1), hess (B, k+1, k+1), the feature residual E_w φ (B, k) and KL (B,).
     """
     z, nu = _logits(p, theta, beta)
-    w, kl = _kl(z)
+    return _newton_system(p.augmented(), theta, beta, nu, z, p.kl_bound)
+
+
+def _newton_system(
+    design: torch.Tensor, theta: torch.Tensor, beta: torch.Tensor, nu: torch.Tensor,
+    z: torch.Tensor, kl_bound: float, out: torch.Tensor | None = None,
+):
+    """Gradient and Hessian of G from the logits z (B, N) and the design rows [φ, Ā, 1].
+
+    The weighted Gram matrix Σ_i w_i d_i d_iᵀ of the rows d = [φ, Ā, 1] holds E_w φ, E_w Ā,
+    E_w φφᵀ, E_w φĀ and E_w Ā² at once: one elementwise pass and one batched matmul.
+    """
+    k = theta.shape[-1]
+    lse = torch.logsumexp(z, dim=-1)
+    w = torch.exp(z - lse[:, None])  # softmax(z)
+    kl = (w * z).sum(dim=-1) - (lse - math.log(z.shape[-1]))
+    # w d_i for every row, into a buffer the caller keeps across iterations when it has one
+    # (at N = 1e5 a fresh (B, N, k+2) tensor per iteration costs more in page faults than
+    # the arithmetic)
+    scaled = torch.mul(design, w[:, :, None], out=None if out is None else out[: design.shape[0]])
+    gram = design.transpose(-1, -2) @ scaled  # (B, k+2, k+2)
+    mean = gram[:, : k + 1, k + 1]  # [E_w φ, E_w Ā]
+    cov = gram[:, : k + 1, : k + 1] - mean[:, :, None] * mean[:, None, :]
+    mean_phi = mean[:, :k]
+    cov_phi, cov_phi_a, var_a = cov[:, :k, :k], cov[:, :k, k], cov[:, k, k]
     e = beta.exp()
-    mean_phi = (w[:, None, :] @ p.phi).squeeze(-2)  # (B, k)
-    mean_a = (w * p.abar).sum(dim=-1)
-    d_phi = p.phi - mean_phi[:, None, :]
-    d_a = p.abar - mean_a[:, None]
-    w_phi = w[:, :, None] * d_phi
-    cov_phi = w_phi.transpose(-1, -2) @ d_phi  # (B, k, k)
-    cov_phi_a = (w_phi * d_a[:, :, None]).sum(dim=-2)  # (B, k)
-    var_a = (w * d_a * d_a).sum(dim=-1)
 
     g_theta = -nu[:, None] * mean_phi
-    g_nu = p.kl_bound - kl - (theta * mean_phi).sum(dim=-1)
+    g_nu = kl_bound - kl - (theta * mean_phi).sum(dim=-1)
     h_tn = -mean_phi + cov_phi_a / nu[:, None]
     h_nn = var_a / nu**3
 
-    k = theta.shape[-1]
     grad = torch.cat([g_theta, (e * g_nu)[:, None]], dim=-1)
     hess = theta.new_empty(theta.shape[0], k + 1, k + 1)
     hess[:, :k, :k] = nu[:, None, None] * cov_phi
@@ -195,30 +245,75 @@ def _max_abs(x: torch.Tensor) -> torch.Tensor:
     return x.abs().amax(dim=-1)
 
 
-def _converged(p: _Problem, beta, mean_phi, kl, tol: float) -> torch.Tensor:
+def _converged(beta, beta_min, kl_bound: float, mean_phi, kl, tol: float) -> torch.Tensor:
     feat_ok = _max_abs(mean_phi) <= tol
-    at_floor = beta <= p.beta_min + 1e-9
-    kl_ok = torch.where(at_floor, kl <= p.kl_bound + tol, (kl - p.kl_bound).abs() <= tol)
+    at_floor = beta <= beta_min + 1e-9
+    kl_ok = torch.where(at_floor, kl <= kl_bound + tol, (kl - kl_bound).abs() <= tol)
     return feat_ok & kl_ok
 
 
+def _drop_rows(t: torch.Tensor, keep: torch.Tensor, in_place: bool) -> torch.Tensor:
+    """t[keep] for an increasing index ``keep``; in place, by moving the kept rows forward.
+
+    In place avoids a fresh allocation of the largest tensor (the design rows, ~1 GB at
+    N = 1e5) at every compaction; it is safe because keep[i] ≥ i.
+    """
+    if not in_place:
+        return t[keep]
+    for i, j in enumerate(keep.tolist()):
+        if i != j:
+            t[i].copy_(t[j])
+    return t[: keep.numel()]
+
+
 def _solve_newton(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: float):
-    """Levenberg–Marquardt damped Newton, each problem with its own damping and stopping test."""
+    """Levenberg–Marquardt damped Newton, each problem with its own damping and stopping test.
+
+    The batch is compacted as problems converge, so the late iterations of the slowest
+    problems do not pay for the finished ones; each iteration costs one weighted Gram matrix
+    of the design rows (the Hessian) and one matrix-vector product (the trial point's
+    logits, reused as the next iterate's when the step is accepted).
+    """
     batch, _, k = p.phi.shape
-    theta = p.phi.new_zeros(batch, k)
-    beta = beta0.clone()
+    theta_out = p.phi.new_zeros(batch, k)
+    beta_out = beta0.clone()
+    device = p.phi.device
+    iterations = torch.zeros(batch, dtype=torch.long, device=device)
+    index = torch.arange(batch, device=device)  # the problems still being solved
+    design, beta_min, inv_scale = p.augmented(), p.beta_min, 1.0 / p.scale
+    owned = False  # design is the caller's until the first compaction copies it
+    theta, beta = theta_out.clone(), beta0.clone()
     damping = p.phi.new_full((batch,), 1e-4)
-    iterations = torch.zeros(batch, dtype=torch.long)
-    done = torch.zeros(batch, dtype=torch.bool)
-    value = _objective(p, theta, beta)
     eye = torch.eye(k + 1, dtype=theta.dtype, device=theta.device)
+
+    def logits(theta: torch.Tensor, beta: torch.Tensor):
+        nu = inv_scale + beta.exp()
+        coef = torch.cat([-theta, (1.0 / nu)[:, None], torch.zeros_like(nu)[:, None]], dim=-1)
+        return (design @ coef[:, :, None]).squeeze(-1), nu  # z = Ā/ν − θ̃ᵀφ, (B', N)
+
+    def objective(z: torch.Tensor, nu: torch.Tensor) -> torch.Tensor:
+        return nu * (torch.logsumexp(z, dim=-1) - math.log(z.shape[-1]) + p.kl_bound)
+
+    z, nu = logits(theta, beta)
+    value = objective(z, nu)
+    done = torch.zeros(batch, dtype=torch.bool, device=device)
+    buffer = torch.empty_like(design)
     for _ in range(max_iterations):
-        grad, hess, mean_phi, kl = _derivatives(p, theta, beta)
-        done = done | _converged(p, beta, mean_phi, kl, tol) | (damping > 1e12)
+        grad, hess, mean_phi, kl = _newton_system(design, theta, beta, nu, z, p.kl_bound, buffer)
+        done = done | _converged(beta, beta_min, p.kl_bound, mean_phi, kl, tol) | (damping > 1e12)
         if done.all():
             break
+        if done.sum() * 4 >= done.numel():  # compact: drop the finished problems' rows
+            theta_out[index[done]], beta_out[index[done]] = theta[done], beta[done]
+            keep = (~done).nonzero().squeeze(-1)
+            design, owned = _drop_rows(design, keep, owned), True
+            index, beta_min, inv_scale = index[keep], beta_min[keep], inv_scale[keep]
+            theta, beta, nu, z, value, damping = (
+                t[keep] for t in (theta, beta, nu, z, value, damping)
+            )
+            grad, hess, done = grad[keep], hess[keep], done[keep]
         # At the floor of β with the gradient pushing further down, fix β (projected step).
-        pinned = (beta <= p.beta_min + 1e-9) & (grad[:, k] > 0)
+        pinned = (beta <= beta_min + 1e-9) & (grad[:, k] > 0)
         grad[:, k] = torch.where(pinned, 0.0, grad[:, k])
         hess[:, k, :k] = torch.where(pinned[:, None], 0.0, hess[:, k, :k])
         hess[:, :k, k] = torch.where(pinned[:, None], 0.0, hess[:, :k, k])
@@ -228,15 +323,19 @@ def _solve_newton(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: fl
         step = torch.linalg.solve(hess + damping[:, None, None] * diag[:, :, None] * eye, -grad)
         step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
         new_theta = theta + step[:, :k]
-        new_beta = torch.maximum(torch.clamp(beta + step[:, k], max=_BETA_MAX), p.beta_min)
-        new_value = _objective(p, new_theta, new_beta)
+        new_beta = torch.maximum(torch.clamp(beta + step[:, k], max=_BETA_MAX), beta_min)
+        new_z, new_nu = logits(new_theta, new_beta)
+        new_value = objective(new_z, new_nu)
         accept = ~done & torch.isfinite(new_value) & (new_value <= value + 1e-13 * value.abs())
         theta = torch.where(accept[:, None], new_theta, theta)
         beta = torch.where(accept, new_beta, beta)
+        nu = torch.where(accept, new_nu, nu)
+        z = torch.where(accept[:, None], new_z, z)
         value = torch.where(accept, new_value, value)
         damping = torch.where(accept, (damping / 3).clamp_min(1e-12), damping * 5)
-        iterations += (~done).long()
-    return theta, beta, iterations
+        iterations[index] += (~done).long()
+    theta_out[index], beta_out[index] = theta, beta
+    return theta_out, beta_out, iterations
 
 
 def _solve_lbfgs(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: float):
@@ -274,7 +373,7 @@ def _solve_lbfgs(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: flo
                 z, _ = _logits(sub, params[None, :k], beta)
                 w, kl = _kl(z)
                 mean_phi = (w[:, None, :] @ sub.phi).squeeze(-2)
-                if _converged(sub, beta, mean_phi, kl, tol).all():
+                if _converged(beta, sub.beta_min, sub.kl_bound, mean_phi, kl, tol).all():
                     break
             if optimizer.state[params].get("prev_loss") is None:
                 break
@@ -339,10 +438,10 @@ def solve_dual(
     # samples, where Cov_w(φ) is singular and the problem is nearly flat.)
     beta0 = p.phi.new_zeros(batch)
 
-    fallback_beta = _solve_temperature(p)
     zeros = p.phi.new_zeros(batch, p.phi.shape[-1])
     if p.phi.shape[-1] == 0:
-        theta, beta, iterations = zeros, fallback_beta, torch.zeros(batch, dtype=torch.long)
+        beta = _solve_temperature(p)
+        theta, iterations = zeros, torch.zeros(batch, dtype=torch.long, device=zeros.device)
     elif solver == "newton":
         theta, beta, iterations = _solve_newton(p, beta0, max_iterations, tolerance)
     else:
@@ -358,8 +457,10 @@ def solve_dual(
             "dual: %d of %d problems failed the identity check; using the θ = 0 fallback",
             int(fallback.sum()), batch,
         )
+        # The 1-D search runs on the failed problems only: they are rare.
+        failed = fallback.nonzero().squeeze(-1)
         theta = torch.where(fallback[:, None], zeros, theta)
-        beta = torch.where(fallback, fallback_beta, beta)
+        beta = beta.index_put((failed,), _solve_temperature(p.select(failed)))
         weights, kl, feature_error = _check(p, theta, beta)
         active = beta > p.beta_min + 1e-9
     eta = p.scale * beta.exp()

@@ -28,7 +28,17 @@ from collections.abc import Sequence
 
 import torch
 
+from pireps_torch.dynamics.fused import (
+    ChainCoefficients,
+    CompiledAdvance,
+    advance,
+    two_link_accel,
+)
+
 INTEGRATORS = ("semi_implicit_euler", "rk4", "euler")
+# Eagerly, chains of n >= 3 links use the batched LU solve below this batch size and the
+# unrolled column form (fused.py) from it on.
+_COLUMNS_MIN_BATCH = 4096
 
 
 def _per_link(
@@ -97,6 +107,11 @@ class NLinkPendulum:
         gravity: g in m/s², acting along −z.
         dtype: floating dtype of every computation.
         device: device of every computation.
+        compile: run each control step's substep loop through ``torch.compile`` (fused into
+            one kernel; pays for batches of thousands and long runs, see docs/performance.md).
+            The first step compiles for tens of seconds; if compiling fails the step logs a
+            warning and runs eagerly. Batches of one state and steps that need gradients
+            always run eagerly.
     """
 
     def __init__(
@@ -115,6 +130,7 @@ class NLinkPendulum:
         gravity: float = 9.81,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
+        compile: bool = False,
     ) -> None:
         n = _check_positive_int("num_links", num_links)
         if (
@@ -160,6 +176,7 @@ class NLinkPendulum:
         self.gravity = float(gravity)
         self.dtype = dtype
         self.device = torch.device(device)
+        self.compile = bool(compile)
 
         def put(t: torch.Tensor) -> torch.Tensor:
             return t.to(dtype=dtype, device=self.device)
@@ -186,13 +203,11 @@ class NLinkPendulum:
         self._lower_inv = put(
             torch.eye(n, dtype=torch.float64) - torch.tril(ones, -1).triu(-1)
         )  # L⁻¹
-        # The n == 2 closed form reads its coefficients as Python floats (a11, a12, a22, g b1, g b2).
-        self._two_link = (
-            coupling[0, 0].item(),
-            coupling[0, -1].item(),
-            coupling[-1, -1].item(),
-            self.gravity * moment[0].item(),
-            self.gravity * moment[-1].item(),
+        # The fused substep loop (fused.py) reads the constants as Python floats.
+        self._coefficients = ChainCoefficients(
+            tuple(tuple(row) for row in coupling.tolist()),
+            tuple((self.gravity * moment).tolist()),
+            tuple(viscous.tolist()),
         )
 
     # ----------------------------------------------------------------------------- kinematics
@@ -274,7 +289,10 @@ class NLinkPendulum:
 
     def _qdd(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         if self.num_links == 2:
-            return self._qdd_two_links(q, qd, tau)
+            return torch.stack(
+                two_link_accel(q.unbind(-1), qd.unbind(-1), tau.unbind(-1), self._coefficients),
+                -1,
+            )
         mass_abs, h_abs = self._absolute_terms(q, qd)
         rhs = (tau - self.friction * qd) @ self._lower_inv - h_abs  # rows: L⁻ᵀ(τ − f q̇) − h_abs
         # A batched LU solve: on the CPU at batch 800, n = 3…6, it takes half the time of
@@ -282,23 +300,6 @@ class NLinkPendulum:
         # definite). The _ex form skips the error check that would synchronise a GPU.
         theta_dd, _ = torch.linalg.solve_ex(mass_abs, rhs)
         return theta_dd @ self._lower_inv.T  # rows: q̈ = L⁻¹ θ̈
-
-    def _qdd_two_links(self, q: torch.Tensor, qd: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """The n == 2 case of _qdd with the 2×2 system in absolute angles solved in closed form."""
-        a11, a12, a22, gb1, gb2 = self._two_link
-        q1, q2 = q.unbind(-1)
-        w1, w2 = (tau - self.friction * qd).unbind(-1)
-        v1, v2 = qd.unbind(-1)
-        v2 = v1 + v2  # θ̇_2
-        c, s = q2.cos(), q2.sin()  # θ_2 − θ_1 = q_2
-        # r = L⁻ᵀ(τ − f q̇) − h_abs, with sin(θ_1 − θ_2) = −s
-        r1 = w1 - w2 + a12 * s * v2.square() + gb1 * q1.sin()
-        r2 = w2 - a12 * s * v1.square() + gb2 * (q1 + q2).sin()
-        off = a12 * c
-        det = a11 * a22 - off.square()
-        theta_dd1 = (a22 * r1 - off * r2) / det
-        theta_dd2 = (a11 * r2 - off * r1) / det
-        return torch.stack((theta_dd1, theta_dd2 - theta_dd1), -1)
 
     def energy(self, x: torch.Tensor) -> torch.Tensor:
         """Total mechanical energy, kinetic plus potential (zero potential at the base height).
@@ -358,9 +359,26 @@ class NLinkPendulum:
                 f"got {tuple(x.shape)} and {tuple(tau.shape)}"
             )
         batch = torch.broadcast_shapes(x.shape[:-1], tau.shape[:-1])
-        x = x.expand(*batch, 2 * n)
+        flat_x = x.expand(*batch, 2 * n).reshape(-1, 2 * n)
+        flat_tau = tau.expand(*batch, n).reshape(-1, n)
+        return self._advance(flat_x, flat_tau).reshape(*batch, 2 * n)
+
+    def _advance(self, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """The substep loop of one control step, x (B, 2n), saturated τ (B, n) → (B, 2n)."""
+        n, h = self.num_links, self.dt / self.substeps
+        options = {"integrator": self.integrator, "substeps": self.substeps, "h": h}
+        needs_grad = torch.is_grad_enabled() and (x.requires_grad or tau.requires_grad)
+        if self.compile and x.shape[0] > 1 and not needs_grad:
+            with torch.no_grad():
+                fused = CompiledAdvance.call(x, tau, self._coefficients, **options)
+            if fused is not None:
+                return fused
+        # The column form (fused.py) is one elementwise op per term: for the double link it
+        # is always the cheaper program; for n links it beats the batched LU solve once the
+        # ops are long enough to hide their dispatch (measured crossover ~2-4k states).
+        if n <= 2 or x.shape[0] >= _COLUMNS_MIN_BATCH:
+            return advance(x, tau, self._coefficients, **options)
         q, qd = x[..., :n], x[..., n:]
-        h = self.dt / self.substeps
         f = self._qdd
         for _ in range(self.substeps):
             if self.integrator == "semi_implicit_euler":

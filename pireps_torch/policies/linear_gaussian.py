@@ -87,7 +87,11 @@ class LinearGaussianPolicy(nn.Module):
     ) -> torch.Tensor:
         """log N(ũ_t; k_t + K_t x_t, Σ_t + Σ_ε), x (T, ..., n), ũ (T, ..., m) → (T, ...)."""
         scale_tril = torch.linalg.cholesky(self.cov + noise_cov)
-        return log_density(u_total - self.means(x), scale_tril)
+        shape = x.shape
+        flat_x, flat_u = x.reshape(shape[0], -1, shape[-1]), u_total.reshape(shape[0], -1, self.action_dim)
+        # ũ − (k_t + K_t x) in one batched multiply-add over t
+        residual = torch.baddbmm(flat_u - self.offset[:, None, :], flat_x, self.gain.mT, alpha=-1.0)
+        return log_density(residual.reshape(u_total.shape), scale_tril)
 
     @property
     def exploration_std(self) -> torch.Tensor:

@@ -49,6 +49,9 @@ class SwingUpTask:
         success_threshold: RMS angle (rad) below which a rollout counts as balanced.
         clip_command: saturate u before adding the noise (toolbox) instead of saturating ũ.
         dtype, device: of every tensor of the task.
+        compile: fuse the dynamics' substep loop with ``torch.compile`` (`NLinkPendulum`);
+            the first rollout compiles for tens of seconds, so it pays only for large N or
+            long runs (docs/performance.md).
     """
 
     def __init__(
@@ -75,6 +78,7 @@ class SwingUpTask:
         clip_command: bool = False,
         dtype: torch.dtype | str = "float64",
         device: str | torch.device = "cpu",
+        compile: bool = False,
     ) -> None:
         check_positive_int("num_links", num_links)
         check_positive("dt", dt)
@@ -109,7 +113,7 @@ class SwingUpTask:
             num_links=num_links, dt=dt, link_lengths=link_length, link_masses=link_mass,
             inertias=moment, friction=friction,
             torque_limit=None if clip_command else torque_limit,
-            integrator=integrator, substeps=substeps, **kw,
+            integrator=integrator, substeps=substeps, compile=bool(compile), **kw,
         )
         self.torque_limit = torch.full((num_links,), float(torque_limit), **kw) if clip_command else None
         self.noise_cov = control_noise_cov(noise_std, dt, num_links, **kw)
