@@ -213,7 +213,7 @@ def bench_rollouts(device: str, repeats: int, quick: bool, compiled: bool) -> No
                         compile_rows.append([name, f"{num:,}", dtype, f"{first - steady:.1f}",
                                              f"{eager_s:.3f}", f"{steady:.3f}", even])
     _table(["chain", "N", "dtype", "simulator", "control steps/s", "vs MuJoCo",
-            "max |Δx| vs MuJoCo"], rows)
+            "max \\|Δx\\| vs MuJoCo"], rows)
     if compile_rows:
         print("torch.compile: the first rollout's extra seconds (batches below "
               "8192 and from 8192 on compile separately), and after how many rollouts the "
@@ -310,7 +310,7 @@ def bench_dual(device: str, repeats: int, quick: bool) -> None:
         rows.append(["torch.optim.LBFGS per step (ours, solver=lbfgs, after its fallbacks)", f"{seconds:.2f}",
                      f"{seconds / ours:.0f}×", f"{kl_err:.1e}", f"{feat_err:.1e}",
                      f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}"])
-    _table(["solver", "seconds for all", "vs ours", "worst |KL − ε|", "worst feature error",
+    _table(["solver", "seconds for all", "vs ours", "worst \\|KL − ε\\|", "worst feature error",
             "max iterations, fallbacks"], rows)
 
 
@@ -347,7 +347,7 @@ def bench_iteration(device: str, repeats: int, compiled: bool) -> None:
                     + [f"{phases[k]:.4f}" for k in ("rollout", "dual", "fit", "total")]
                     + [f"{m['dual/kl_error_max']:.0e} / {m['dual/feature_error_max']:.0e}",
                        f"{compile_s:.1f}" if fused else "–"])
-    _table(["dynamics", "rollout", "dual", "fit", "total", "dual |KL−ε| / feature error",
+    _table(["dynamics", "rollout", "dual", "fit", "total", "dual \\|KL−ε\\| / feature error",
             "compile s (once)"], rows)
 
 

@@ -33,6 +33,8 @@ SOLVERS = ("newton", "lbfgs")
 _INACTIVE_ETA = 1e-8
 # Range of the scale-free log-temperature β: e^β ∈ [1e-10/s, 1e8].
 _BETA_MAX = math.log(1e8)
+# The batched Newton solver takes the problems in groups of about this many values (B × N).
+_GROUP_ELEMENTS = 2**18
 
 
 @dataclass(frozen=True)
@@ -443,7 +445,16 @@ def solve_dual(
         beta = _solve_temperature(p)
         theta, iterations = zeros, torch.zeros(batch, dtype=torch.long, device=zeros.device)
     elif solver == "newton":
-        theta, beta, iterations = _solve_newton(p, beta0, max_iterations, tolerance)
+        # The problems are independent: solved in groups of about _GROUP_ELEMENTS values
+        # (all 70 steps at once at N = 800), an iteration's (problems × N) temporaries stay
+        # in cache at large N, which keeps the time per sample flat (measured: 1e4 and 1e5
+        # both ~65 µs per sample for 70 duals; 2.5× that at 1e5 without the groups).
+        size = max(1, _GROUP_ELEMENTS // p.abar.shape[-1])
+        parts = [
+            _solve_newton(p.select(slice(i, i + size)), beta0[i : i + size], max_iterations, tolerance)
+            for i in range(0, batch, size)
+        ]
+        theta, beta, iterations = (torch.cat(part) for part in zip(*parts))
     else:
         theta, beta, iterations = _solve_lbfgs(p, beta0, max_iterations, tolerance)
 

@@ -15,8 +15,13 @@ def quadratic_features(x: torch.Tensor) -> torch.Tensor:
         φ(x) = [x_1 … x_n, x_i x_j for i ≤ j], shape (..., n + n(n+1)/2).
     """
     n = x.shape[-1]
-    rows, cols = torch.triu_indices(n, n, device=x.device)
-    return torch.cat([x, x[..., rows] * x[..., cols]], dim=-1)
+    phi = x.new_empty(x.shape[:-1] + (n + n * (n + 1) // 2,))
+    phi[..., :n] = x
+    start = n
+    for i in range(n):  # x_i x_j for j >= i, written in place: no (..., d) temporaries
+        torch.mul(x[..., i : i + 1], x[..., i:], out=phi[..., start : start + n - i])
+        start += n - i
+    return phi
 
 
 def standardize(phi: torch.Tensor, *, rel_tol: float = 1e-12) -> torch.Tensor:
@@ -32,11 +37,16 @@ def standardize(phi: torch.Tensor, *, rel_tol: float = 1e-12) -> torch.Tensor:
     Returns:
         Standardised features, shape (..., N, d), batch mean 0 and std 1 (or all 0).
     """
+    return _standardize_(phi.clone(), rel_tol)
+
+
+def _standardize_(phi: torch.Tensor, rel_tol: float = 1e-12) -> torch.Tensor:
+    """`standardize` in place (the features of 70 × 10⁵ states are 0.8 GB: no temporaries)."""
     mean = phi.mean(dim=-2, keepdim=True)
     std = phi.std(dim=-2, keepdim=True, correction=0)
     constant = std <= rel_tol * (1.0 + mean.abs())
     safe_std = torch.where(constant, torch.ones_like(std), std)
-    return torch.where(constant, torch.zeros_like(phi), (phi - mean) / safe_std)
+    return phi.sub_(mean).div_(safe_std).masked_fill_(constant, 0.0)
 
 
 def state_features(x: torch.Tensor) -> torch.Tensor:
@@ -48,4 +58,4 @@ def state_features(x: torch.Tensor) -> torch.Tensor:
     Returns:
         shape (..., N, n + n(n+1)/2).
     """
-    return standardize(quadratic_features(x))
+    return _standardize_(quadratic_features(x))
