@@ -34,6 +34,7 @@ from pireps_torch.dynamics.fused import (
     advance,
     two_link_accel,
 )
+from pireps_torch.validation import check_positive_int
 
 INTEGRATORS = ("semi_implicit_euler", "rk4", "euler")
 # Eagerly, chains of n >= 3 links use the batched LU solve below this batch size and the
@@ -76,12 +77,6 @@ def _per_link(
             bound += f" and <= {maximum}"
         raise ValueError(f"{name} must be finite and {bound}, got {values.tolist()}")
     return values
-
-
-def _check_positive_int(name: str, value: int, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
-    return value
 
 
 class NLinkPendulum:
@@ -132,7 +127,8 @@ class NLinkPendulum:
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
-        n = _check_positive_int("num_links", num_links)
+        check_positive_int("num_links", num_links)
+        n = num_links
         if (
             isinstance(dt, bool)
             or not isinstance(dt, (int, float))
@@ -142,7 +138,7 @@ class NLinkPendulum:
             raise ValueError(f"dt must be > 0 and finite, got {dt!r}")
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-        _check_positive_int("substeps", substeps)
+        check_positive_int("substeps", substeps)
         if (
             isinstance(gravity, bool)
             or not isinstance(gravity, (int, float))
