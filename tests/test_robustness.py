@@ -296,7 +296,9 @@ def test_a_run_killed_with_sigkill_resumes_to_the_same_final_policy(tmp_path):
     make_trainer(_compose(*overrides), tmp_path / "reference").run()
 
     run_dir = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={run_dir}", *overrides]
+    # The run to kill is told to go on far longer, so a loaded machine that lets it run on
+    # before the kill lands cannot let it finish; `iterations` may change on resume.
+    cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={run_dir}", *overrides, "iterations=100000"]
     proc = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
@@ -308,7 +310,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_same_final_policy(tmp_path):
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
     killed_at = load_checkpoint(run_dir)["iteration"]
-    assert 3 <= killed_at < 30
+    assert 3 <= killed_at < 30, f"the kill landed only at iteration {killed_at}"
 
     result = _cli(f"resume={run_dir}", *overrides)  # hydra.run.dir follows resume=
     assert result.returncode == 0, result.stderr
