@@ -12,7 +12,7 @@ from typing import Any
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams as hparams_summary
 
-TAG_GROUPS = ("train", "eval", "dual", "policy", "time")
+TAG_GROUPS = ("train", "eval", "dual", "policy", "model", "time")
 
 HParamValue = int | float | str
 

@@ -136,7 +136,10 @@ class _Position:
 class Trainer:
     """Runs an algorithm on a task for a number of iterations and records everything.
 
-    Each iteration: N rollouts of the current policy, the algorithm's update, and every
+    Each iteration: N rollouts of the current policy (N = ``algorithm.num_samples``, or
+    ``algorithm.rollouts_at(iteration)`` where the algorithm defines it: model-based PI-REPS
+    takes a larger first batch; ``train/samples`` counts the rollouts so far), the
+    algorithm's update, and every
     ``eval_every`` iterations an evaluation of the mean policy on fresh noisy rollouts
     (ALGORITHM.md §5). Writes to ``output_dir``: TensorBoard events (``tb/``),
     ``metrics.json`` and ``checkpoint.pt``.
@@ -310,9 +313,15 @@ class Trainer:
             iteration=iteration, checkpoint_iteration=self._checkpoint_iteration,
         )
 
+    def _rollouts_at(self, iteration: int) -> int:
+        """Real rollouts at ``iteration``: ``algorithm.rollouts_at(iteration)`` where the
+        algorithm defines it (model-based PI-REPS: a larger first batch), else ``num_samples``."""
+        per_iteration = getattr(self.algorithm, "rollouts_at", None)
+        return self.algorithm.num_samples if per_iteration is None else int(per_iteration(iteration))
+
     def _iteration(self, iteration: int, pos: _Position) -> dict[str, float]:
         """Rollouts, update and (when due) evaluation; advances ``pos`` only when all are sound."""
-        num_samples = self.algorithm.num_samples
+        num_samples = self._rollouts_at(iteration)
         stage = "rollout"
         try:
             t0 = time.perf_counter()
@@ -325,7 +334,9 @@ class Trainer:
             metrics = {
                 "train/return": float(traj.returns().mean()),
                 "train/pi_objective": float(traj.pi_objective(self.task.temperature).mean()),
-                "train/samples": float(iteration * num_samples),
+                # rollouts of the task (the real system) so far: iteration × N, or the sum
+                # of rollouts_at (a pure function of the iteration, so resume stays exact)
+                "train/samples": float(sum(self._rollouts_at(i) for i in range(1, iteration + 1))),
                 **update_metrics,
                 "time/rollout": t1 - t0,
             }

@@ -38,7 +38,9 @@ def test_every_task_config_builds(task):
 @pytest.mark.parametrize("policy", POLICIES)
 def test_every_algorithm_and_policy_config_builds(algorithm, policy):
     parts = build(_compose(f"algorithm={algorithm}", f"policy={policy}"))
-    assert parts["algorithm"].num_samples == 800
+    # N real rollouts per iteration: the paper's 800; model-based PI-REPS collects 5 (its
+    # 1000 virtual ones per update come from the models)
+    assert parts["algorithm"].num_samples == (5 if algorithm == "pireps_model_based" else 800)
 
 
 @pytest.mark.parametrize(

@@ -52,7 +52,7 @@ def _sweep(experiment: str) -> dict[str, list[str]]:
 
 
 def test_there_is_a_quick_variant_of_every_figure():
-    assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig5"]
+    assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig4b", "fig5"]
     assert QUICK == [f"quick/{e}" for e in EXPERIMENTS]
 
 
@@ -111,6 +111,24 @@ def test_plot_tool_draws_a_fake_sweep(tmp_path, capsys):
     assert mean == pytest.approx(-0.5) and se == pytest.approx(np.std([0.0, 1.0], ddof=1) / np.sqrt(2))
     assert rows[1]["iterations_to_success"] == [5, 5]  # success rate 0.5 first at iteration 5
     assert "| ε=0.9 | 2 | 10 |" in capsys.readouterr().out
+
+
+def test_plot_tool_draws_several_sweeps_together_and_filters_jobs(tmp_path, capsys):
+    first, second = tmp_path / "a", tmp_path / "b"
+    _fake_sweep(first)
+    _fake_sweep(second)
+    for overrides in second.glob("*/.hydra/overrides.yaml"):  # the second is another experiment
+        overrides.write_text(overrides.read_text().replace("quick/fig3a", "quick/fig4b"))
+    out = tmp_path / "both"
+    args = [str(first), str(second), "--where", "algorithm.kl_bound=0.9", "--x", "samples",
+            "--log-x", "--samples-label", "real episodes", "--out", str(out)]
+    assert _tool("plot_experiment").main(args) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())
+    # ε = 0.3 is filtered out of both sweeps; the two experiments are two curves
+    assert sorted((r["curve"], r["seeds"]) for r in rows) == [("model-based", 2), ("quick/fig3a", 2)]
+    with pytest.raises(SystemExit):
+        _tool("plot_experiment").main([str(first), "--where", "algorithm.kl_bound=7"])
+    assert "no job is left" in capsys.readouterr().err
 
 
 def test_render_draws_the_arm_at_successive_steps():

@@ -1,7 +1,8 @@
 """Draw one figure panel of the paper from a sweep: mean ± standard error across seeds.
 
-    python tools/plot_experiment.py SWEEP_DIR [--x iteration|samples|both] [--out PREFIX]
-                                              [--metrics eval/return,eval/balance_error,...]
+    python tools/plot_experiment.py SWEEP_DIR [SWEEP_DIR ...] [--x iteration|samples|both]
+        [--out PREFIX] [--metrics eval/return,eval/balance_error,...] [--log-x]
+        [--samples-label "real episodes"] [--where KEY=VALUE ...]
 
 SWEEP_DIR is a Hydra multirun directory (``multirun/<figure>/<date_time>``, one folder per
 job). Each job's scalars are read from its TensorBoard events (``tb/``), or from its
@@ -10,7 +11,8 @@ that differ only in ``seed`` form one curve. Writes ``PREFIX.png``, ``PREFIX.pdf
 ``PREFIX.md`` (a table per curve: final return, balance error and success rate, mean ± s.e.,
 the iterations each seed needed to reach a success rate of 50%, and the jobs whose
 metrics.json does not say "completed", e.g. a diverged run), by default
-``SWEEP_DIR/plot.*``, and prints the table.
+``SWEEP_DIR/plot.*``, and prints the table. Several sweeps are drawn in one panel (e.g.
+model-based beside model-free PI-REPS, against real episodes: ``--x samples``).
 """
 
 from __future__ import annotations
@@ -39,8 +41,13 @@ LABELS = {  # the paper's names for the methods
     "step_n400": "step-based, N=400",
     "episode_n400": "episode-based, N=400",
     "episode_n2000": "episode-based, N=2000",
+    "quick/fig4b": "model-based",
+    "fig4b": "model-based",
+    "quick/fig1a": "model-free",
+    "fig1a": "model-free",
 }
 KEYS = {
+    "+experiment": "",
     "+experiment/method": "",
     "+experiment/curve": "",
     "algorithm": "",
@@ -48,6 +55,9 @@ KEYS = {
     "algorithm.kl_bound": "ε=",
     "policy.init_std": "Σ₀ std=",
     "task.noise_std": "σ_w=",
+    "algorithm.time_bandwidth": "kernel ±",
+    "algorithm.forgetting": "γ=",
+    "algorithm.virtual_updates": "updates per fit=",
 }
 TITLES = {
     "eval/return": "return (mean policy)",
@@ -123,6 +133,8 @@ def load_sweep(sweep_dir: Path) -> list[Run]:
 def curve_label(key: tuple[tuple[str, str], ...]) -> str:
     parts = []
     for name, value in key:
+        if value == "":  # a key other sweeps set and this one leaves at its default
+            continue
         value = LABELS.get(value, value)
         if name == "policy.init_std" and float(value) <= 1e-3:
             parts.append("noise only")
@@ -213,7 +225,10 @@ def summary_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(groups, metrics: list[str], axes_x: list[str], title: str, dpi: int = 110) -> Figure:
+def plot(
+    groups, metrics: list[str], axes_x: list[str], title: str, dpi: int = 110, *,
+    log_x: bool = False, samples_label: str = "samples",
+) -> Figure:
     fig = Figure(figsize=(4.2 * len(metrics), 3.3 * len(axes_x)), dpi=dpi)
     FigureCanvasAgg(fig)
     for row, x_name in enumerate(axes_x):
@@ -226,7 +241,9 @@ def plot(groups, metrics: list[str], axes_x: list[str], title: str, dpi: int = 1
                 x = steps if x_name == "iteration" else samples_at(runs, steps)
                 (line,) = ax.plot(x, mean, lw=1.5, label=f"{curve_label(key)} ({len(runs)})")
                 ax.fill_between(x, mean - se, mean + se, color=line.get_color(), alpha=0.25, lw=0)
-            ax.set_xlabel("iterations" if x_name == "iteration" else "samples")
+            ax.set_xlabel("iterations" if x_name == "iteration" else samples_label)
+            if log_x:  # symlog: the initial policy sits at 0
+                ax.set_xscale("symlog", linthresh=10)
             ax.set_title(TITLES.get(tag, tag), fontsize=9)
             if tag.endswith("return") or tag.endswith("pi_objective"):
                 ax.set_yscale("symlog", linthresh=1e4)
@@ -242,23 +259,36 @@ def plot(groups, metrics: list[str], axes_x: list[str], title: str, dpi: int = 1
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("sweep_dir", type=Path)
+    parser.add_argument("sweep_dir", type=Path, nargs="+", help="one or more sweeps, drawn together")
     parser.add_argument("--x", choices=("iteration", "samples", "both", "auto"), default="auto",
                         help="x axis; auto: both where the sweep varies N, else iterations")
     parser.add_argument("--metrics", default=",".join(DEFAULT_METRICS), help="comma-separated tags")
     parser.add_argument("--out", type=Path, help="output prefix (default SWEEP_DIR/plot)")
     parser.add_argument("--title", help="default: the sweep's folder names")
     parser.add_argument("--dpi", type=int, default=110, help="of the PNG")
+    parser.add_argument("--log-x", action="store_true", help="logarithmic x axes")
+    parser.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
+                        help="keep only the jobs whose override KEY is VALUE (jobs without KEY stay)")
+    parser.add_argument("--samples-label", default="samples",
+                        help='label of the samples axis, e.g. "real episodes" (model-based runs count those)')
     args = parser.parse_args(argv)
 
-    runs = load_sweep(args.sweep_dir)
+    runs = [run for sweep in args.sweep_dir for run in load_sweep(sweep)]
+    for condition in args.where:
+        key, sep, value = condition.partition("=")
+        if not sep:
+            parser.error(f"--where {condition!r}: expected KEY=VALUE")
+        runs = [r for r in runs if r.overrides.get(key, value) == value]
+    if not runs:
+        parser.error(f"no job is left after --where {args.where}")
     groups = group_runs(runs)
     varies_n = any(name in ("algorithm.num_samples", "+experiment/curve") for key in groups for name, _ in key)
     axes_x = {"auto": ["iteration", "samples"] if varies_n else ["iteration"],
               "both": ["iteration", "samples"]}.get(args.x, [args.x])
-    title = args.title or "/".join(args.sweep_dir.resolve().parts[-2:])
-    fig = plot(groups, args.metrics.split(","), axes_x, title, dpi=args.dpi)
-    out = args.out or args.sweep_dir / "plot"
+    title = args.title or " + ".join("/".join(d.resolve().parts[-2:]) for d in args.sweep_dir)
+    fig = plot(groups, args.metrics.split(","), axes_x, title, dpi=args.dpi,
+               log_x=args.log_x, samples_label=args.samples_label)
+    out = args.out or args.sweep_dir[0] / "plot"
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out.with_suffix(".png"))
     fig.savefig(out.with_suffix(".pdf"))
