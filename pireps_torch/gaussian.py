@@ -6,7 +6,6 @@ import math
 
 import torch
 
-
 # Up to this many dimensions the Mahalanobis term is summed column by column: a few passes
 # over the residuals instead of a triangular solve with millions of right-hand sides.
 _COLUMNWISE_MAX_DIM = 4
@@ -104,3 +103,43 @@ def weighted_least_squares(
     residual = targets - design @ coef.transpose(-1, -2)
     cov = (residual * weights[..., None]).transpose(-1, -2) @ residual
     return coef, cov
+
+
+def gaussian_entropy(cov: torch.Tensor) -> torch.Tensor:
+    """Differential entropy ½ log det(2πe Σ) of N(·, Σ), shape cov.shape[:-2]."""
+    m = cov.shape[-1]
+    return 0.5 * (torch.logdet(cov) + m * math.log(2 * math.pi * math.e))
+
+
+def entropy_projection(cov: torch.Tensor, min_entropy: torch.Tensor) -> torch.Tensor:
+    """The covariance with entropy ≥ ``min_entropy`` that raises only the smallest eigenvalues.
+
+    Water-filling on the eigenvalues λ_1 ≤ … ≤ λ_m of Σ: those below a level τ are raised to
+    τ, with τ chosen so that the entropy is exactly ``min_entropy``; eigenvectors and the
+    larger eigenvalues stay. Where H(Σ) ≥ ``min_entropy`` already, Σ is returned unchanged.
+    (Scaling all of Σ, the entropy projection of Akrour et al. 2019, blows up the long axes
+    when the fit has collapsed one direction to the floor; measured in docs/beyond.md.)
+
+    Args:
+        cov: (B, m, m) symmetric positive definite.
+        min_entropy: (B,) in nats.
+
+    Returns:
+        (B, m, m).
+    """
+    m = cov.shape[-1]
+    target = 2.0 * min_entropy - m * math.log(2 * math.pi * math.e)  # the log det to reach, (B,)
+    evals, evecs = torch.linalg.eigh(0.5 * (cov + cov.transpose(-1, -2)))  # ascending
+    logs = evals.clamp_min(torch.finfo(evals.dtype).tiny).log()  # (B, m)
+    # Raising the k smallest to τ_k: k log τ_k + Σ_{i>k} log λ_i = target.
+    above = logs.flip(-1).cumsum(-1).flip(-1)  # Σ_{i≥k} log λ_i, k = 1 … m
+    above = torch.cat([above[..., 1:], torch.zeros_like(above[..., :1])], dim=-1)  # Σ_{i>k}
+    k = torch.arange(1, m + 1, dtype=logs.dtype, device=logs.device)
+    level = (target[:, None] - above) / k  # log τ_k, (B, m)
+    nxt = torch.cat([logs[..., 1:], torch.full_like(logs[..., :1], math.inf)], dim=-1)
+    first = (level <= nxt).to(torch.int64).argmax(dim=-1, keepdim=True)  # the smallest valid k
+    log_tau = level.gather(-1, first)  # (B, 1)
+    raise_ = (logs.sum(-1) < target)[:, None]
+    new_logs = torch.where(raise_, torch.maximum(logs, log_tau), logs)
+    out = (evecs * new_logs.exp()[..., None, :]) @ evecs.transpose(-1, -2)
+    return torch.where(raise_[..., None], out, cov)

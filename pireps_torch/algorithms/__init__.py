@@ -3,8 +3,15 @@
 from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.algorithms.dual import DualSolution, solve_dual
 from pireps_torch.algorithms.features import quadratic_features, standardize, state_features
+from pireps_torch.algorithms.model_based import ModelBasedState, PIREPSModelBased
 from pireps_torch.algorithms.pi2 import PI2, PI2State, pi2_weights
-from pireps_torch.algorithms.pireps import PIREPS, PIREPSState, weighted_ml_update
+from pireps_torch.algorithms.pireps import (
+    PIREPS,
+    PIREPSState,
+    bound_entropy_loss,
+    pool_over_time,
+    weighted_ml_update,
+)
 from pireps_torch.algorithms.values import path_values
 
 __all__ = [
@@ -13,9 +20,13 @@ __all__ = [
     "PI2State",
     "PIREPS",
     "DualSolution",
+    "ModelBasedState",
+    "PIREPSModelBased",
     "PIREPSState",
+    "bound_entropy_loss",
     "path_values",
     "pi2_weights",
+    "pool_over_time",
     "quadratic_features",
     "solve_dual",
     "standardize",

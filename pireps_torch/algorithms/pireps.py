@@ -15,10 +15,17 @@ import torch
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.algorithms.values import path_values
+from pireps_torch.gaussian import entropy_projection, gaussian_entropy
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import Trajectories
 from pireps_torch.tasks.base import Task
-from pireps_torch.validation import check_choice, check_int_at_least, check_positive
+from pireps_torch.validation import (
+    ConfigError,
+    check_choice,
+    check_int_at_least,
+    check_non_negative,
+    check_positive,
+)
 
 WEIGHTINGS = ("step", "episode")
 
@@ -61,6 +68,16 @@ class PIREPS:
         dual_max_iterations: iteration budget per dual problem.
         dual_tolerance: the solver's stopping test on the identities.
         dual_check_tolerance: the identity check after each solve; failures take the fallback.
+        entropy_loss_bound: beyond the paper (docs/beyond.md). None (the paper): off. γ ≥ 0:
+            after each fit, the entropy of every step's exploration Gaussian N(0, Σ_t) may
+            fall by at most γ nats per update (the bound of MORE, Abdolmaleki et al. 2015),
+            met by raising the smallest eigenvalues of Σ_t (`entropy_projection`). Needs a
+            policy with an exploration covariance ``cov`` of shape (T, m, m).
+        time_pooling: beyond the paper. 0 (the paper): each step's policy is fitted to its own
+            samples. h ≥ 1: the fit at step t also uses the weighted samples of the steps
+            t−h … t+h, with triangular kernel weights (h+1−|s−t|), so that a time-varying
+            law is fitted from about (h+1) times as many samples, at the price of a bias
+            where the law changes within 2h+1 steps.
     """
 
     def __init__(
@@ -74,6 +91,8 @@ class PIREPS:
         dual_max_iterations: int = 200,
         dual_tolerance: float = 1e-8,
         dual_check_tolerance: float = 1e-6,
+        entropy_loss_bound: float | None = None,
+        time_pooling: int = 0,
     ) -> None:
         check_int_at_least("num_samples", num_samples, 2)
         check_positive("kl_bound", kl_bound)
@@ -82,10 +101,15 @@ class PIREPS:
         check_int_at_least("dual_max_iterations", dual_max_iterations, 1)
         check_positive("dual_tolerance", dual_tolerance)
         check_positive("dual_check_tolerance", dual_check_tolerance)
+        if entropy_loss_bound is not None:
+            check_non_negative("entropy_loss_bound", entropy_loss_bound)
+        check_int_at_least("time_pooling", time_pooling, 0)
         self.num_samples, self.kl_bound = num_samples, float(kl_bound)
         self.weighting, self.use_features = weighting, bool(use_features)
         self.dual_solver, self.dual_max_iterations = dual_solver, dual_max_iterations
         self.dual_tolerance, self.dual_check_tolerance = dual_tolerance, dual_check_tolerance
+        self.entropy_loss_bound = None if entropy_loss_bound is None else float(entropy_loss_bound)
+        self.time_pooling = int(time_pooling)
 
     def init_state(self) -> PIREPSState:
         return PIREPSState()
@@ -129,12 +153,81 @@ class PIREPS:
         start = time.perf_counter()
         result, state = self.weights(trajectories, task.temperature, state)
         dual_time = time.perf_counter() - start
-        fit_metrics = weighted_ml_update(task, policy, trajectories, result.weights)
+        previous_cov = None if self.entropy_loss_bound is None else _exploration_cov(policy).clone()
+        fit_metrics = weighted_ml_update(
+            task, policy, trajectories, result.weights, time_pooling=self.time_pooling
+        )
+        if previous_cov is not None:
+            fit_metrics.update(bound_entropy_loss(policy, previous_cov, self.entropy_loss_bound))
         return state, {**result.metrics, **fit_metrics, "time/dual": dual_time}
 
 
+def _exploration_cov(policy: Policy) -> torch.Tensor:
+    cov = getattr(policy, "cov", None)
+    if not torch.is_tensor(cov) or cov.ndim != 3:
+        raise ConfigError(
+            f"algorithm.entropy_loss_bound needs a policy with an exploration covariance `cov` "
+            f"(T, m, m), such as LinearGaussianPolicy; {type(policy).__name__} has none"
+        )
+    return cov
+
+
+@torch.no_grad()
+def bound_entropy_loss(policy: Policy, previous_cov: torch.Tensor, max_loss: float) -> dict[str, float]:
+    """Raise each fitted Σ_t where needed so that H(Σ_t) ≥ H(Σ_t^previous) − γ (in place).
+
+    Args:
+        previous_cov: the exploration covariances before the fit, (T, m, m).
+        max_loss: γ ≥ 0, nats per update and step.
+
+    Returns:
+        ``policy/entropy_projected``, the share of steps that were raised, and the mean
+        exploration std after the projection.
+    """
+    cov = _exploration_cov(policy)
+    min_entropy = gaussian_entropy(previous_cov) - max_loss  # (T,)
+    projected = min_entropy > gaussian_entropy(cov)
+    cov.copy_(entropy_projection(cov, min_entropy))
+    std = torch.diagonal(cov, dim1=-2, dim2=-1).sqrt()
+    return {
+        "policy/entropy_projected": float(projected.double().mean()),
+        "policy/exploration_std": float(std.mean()),
+    }
+
+
+def pool_over_time(
+    x: torch.Tensor, u_total: torch.Tensor, weights: torch.Tensor, half_width: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The samples of steps t−h … t+h as one weighted sample set per step t.
+
+    Step s enters the set of step t with its weights times the triangular kernel
+    κ = h+1−|s−t| (steps outside 0 … T−1 get κ = 0); each step's pooled weights are
+    normalised to sum to 1.
+
+    Args:
+        x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1.
+
+    Returns:
+        x (T, (2h+1)N, n), u_total (T, (2h+1)N, m), weights (T, (2h+1)N).
+    """
+    horizon = weights.shape[0]
+    offsets = torch.arange(-half_width, half_width + 1, device=weights.device)  # (2h+1,)
+    source = torch.arange(horizon, device=weights.device)[:, None] + offsets  # (T, 2h+1)
+    inside = (source >= 0) & (source < horizon)
+    kernel = (half_width + 1 - offsets.abs()).to(weights.dtype) * inside  # (T, 2h+1)
+    source = source.clamp(0, horizon - 1)
+    pooled_w = (weights[source] * kernel[..., None]).reshape(horizon, -1)
+    pooled_w = pooled_w / pooled_w.sum(dim=-1, keepdim=True)
+    return (
+        x[source].reshape(horizon, -1, x.shape[-1]),
+        u_total[source].reshape(horizon, -1, u_total.shape[-1]),
+        pooled_w,
+    )
+
+
 def weighted_ml_update(
-    task: Task, policy: Policy, trajectories: Trajectories, weights: torch.Tensor
+    task: Task, policy: Policy, trajectories: Trajectories, weights: torch.Tensor,
+    *, time_pooling: int = 0,
 ) -> dict[str, float]:
     """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (ALGORITHM.md §2 step 5).
 
@@ -143,15 +236,17 @@ def weighted_ml_update(
 
     Args:
         weights: normalised per step, shape (T, N).
+        time_pooling: h; > 0 fits step t to the samples of t−h … t+h (`pool_over_time`).
 
     Returns:
         ``policy/…`` metrics of the fit and ``time/fit``.
     """
     start = time.perf_counter()
     dtype = trajectories.states.dtype
-    fit_metrics = policy.fit(
-        trajectories.states[:-1], trajectories.controls, weights.to(dtype), task.noise_cov
-    )
+    x, u_total, weights = trajectories.states[:-1], trajectories.controls, weights.to(dtype)
+    if time_pooling > 0:
+        x, u_total, weights = pool_over_time(x, u_total, weights, time_pooling)
+    fit_metrics = policy.fit(x, u_total, weights, task.noise_cov)
     return {
         **{f"policy/{k}": v for k, v in fit_metrics.items()},
         "time/fit": time.perf_counter() - start,

@@ -1,0 +1,19 @@
+# @package _global_
+# Beyond the paper, comparison 1 (docs/beyond.md): the default task (double link, σ_w = √0.5),
+# paper-faithful PI-REPS beside algorithm=pireps_pooled (time pooling
+# of the fit, no entropy bound) on the same seeds, N and iterations.
+# Run (6 jobs, one after another):  OMP_NUM_THREADS=1 pireps-train +experiment=beyond_default
+# Plot:  python tools/plot_experiment.py multirun/beyond_default/<date_time> --x both --out docs/figures/beyond_default
+iterations: 300
+eval_every: 10
+progress: false
+algorithm:
+  num_samples: 2400
+hydra:
+  mode: MULTIRUN
+  sweep:
+    dir: multirun/beyond_default/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      algorithm: pireps,pireps_pooled
+      seed: 0,1,2
