@@ -164,12 +164,49 @@ def test_pooled_update_keeps_the_dual_identities():
     assert metrics["dual/kl_error_max"] < 1e-6 and metrics["dual/feature_error_max"] < 1e-6
 
 
+def test_pooled_mean_with_own_covariance_by_hand():
+    # pool_covariance=False: the mean is the pooled fit, each Σ_t the weighted residual
+    # covariance of step t's own samples around it, minus Σ_ε, floored.
+    task, policy, traj, dims = _swing_up()
+    algorithm = PIREPS(num_samples=200, time_pooling=2, pool_covariance=False)
+    result, _ = algorithm.weights(traj, task.temperature, algorithm.init_state())
+    algorithm.update(task, policy, traj, algorithm.init_state())
+    pooled = LinearGaussianPolicy(**dims)
+    PIREPS(num_samples=200, time_pooling=2).update(task, pooled, traj, PIREPS().init_state())
+    torch.testing.assert_close(policy.gain, pooled.gain, rtol=0, atol=0)  # the same pooled mean
+    torch.testing.assert_close(policy.offset, pooled.offset, rtol=0, atol=0)
+    w = result.weights
+    for t in (0, 35, 69):
+        r = traj.controls[t] - policy.mean(t, traj.states[t])  # (N, m)
+        own = (w[t, :, None] * r).T @ r - task.noise_cov
+        evals, evecs = torch.linalg.eigh(own)
+        expected = evecs @ torch.diag(evals.clamp_min(policy.min_std**2)) @ evecs.T
+        torch.testing.assert_close(policy.cov[t], expected, rtol=1e-10, atol=1e-12)
+    assert not torch.equal(policy.cov, pooled.cov)
+
+
+def test_own_covariance_refuses_a_policy_without_means():
+    task, _, traj, _ = _swing_up(num_samples=20)
+
+    class NoMeans(torch.nn.Module):
+        def fit(self, *args):
+            return {}
+
+    with pytest.raises(ConfigError, match="pool_covariance"):
+        PIREPS(num_samples=20, time_pooling=1, pool_covariance=False).update(
+            task, NoMeans(), traj, PIREPS().init_state()
+        )
+
+
 # ---- configuration --------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize(
     ("key", "value", "match"),
-    [("entropy_loss_bound", -0.1, "entropy_loss_bound"), ("time_pooling", -1, "time_pooling")],
+    [
+        ("entropy_loss_bound", -0.1, "entropy_loss_bound"), ("time_pooling", -1, "time_pooling"),
+        ("pool_covariance", "no", "pool_covariance"),
+    ],
 )
 def test_bad_option_values_name_the_value(key, value, match):
     with pytest.raises(ConfigError, match=rf"{match}.*{value}"):

@@ -15,12 +15,13 @@ import torch
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.algorithms.values import path_values
-from pireps_torch.gaussian import entropy_projection, gaussian_entropy
+from pireps_torch.gaussian import entropy_projection, gaussian_entropy, project_psd
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import Trajectories
 from pireps_torch.tasks.base import Task
 from pireps_torch.validation import (
     ConfigError,
+    check_bool,
     check_choice,
     check_int_at_least,
     check_non_negative,
@@ -78,6 +79,11 @@ class PIREPS:
             t−h … t+h, with triangular kernel weights (h+1−|s−t|), so that a time-varying
             law is fitted from about (h+1) times as many samples, at the price of a bias
             where the law changes within 2h+1 steps.
+        pool_covariance: with ``time_pooling``, whether the exploration covariance is pooled
+            too (True) or fitted from each step's own weighted samples around the pooled
+            mean (False: the pooled residuals also hold the change of the law across the
+            2h+1 steps, which inflates the exploration). Needs a policy with ``means`` and
+            ``cov`` (the linear-Gaussian one) when False.
     """
 
     def __init__(
@@ -93,6 +99,7 @@ class PIREPS:
         dual_check_tolerance: float = 1e-6,
         entropy_loss_bound: float | None = None,
         time_pooling: int = 0,
+        pool_covariance: bool = True,
     ) -> None:
         check_int_at_least("num_samples", num_samples, 2)
         check_positive("kl_bound", kl_bound)
@@ -104,12 +111,13 @@ class PIREPS:
         if entropy_loss_bound is not None:
             check_non_negative("entropy_loss_bound", entropy_loss_bound)
         check_int_at_least("time_pooling", time_pooling, 0)
+        check_bool("pool_covariance", pool_covariance)
         self.num_samples, self.kl_bound = num_samples, float(kl_bound)
         self.weighting, self.use_features = weighting, bool(use_features)
         self.dual_solver, self.dual_max_iterations = dual_solver, dual_max_iterations
         self.dual_tolerance, self.dual_check_tolerance = dual_tolerance, dual_check_tolerance
         self.entropy_loss_bound = None if entropy_loss_bound is None else float(entropy_loss_bound)
-        self.time_pooling = int(time_pooling)
+        self.time_pooling, self.pool_covariance = int(time_pooling), pool_covariance
 
     def init_state(self) -> PIREPSState:
         return PIREPSState()
@@ -155,7 +163,8 @@ class PIREPS:
         dual_time = time.perf_counter() - start
         previous_cov = None if self.entropy_loss_bound is None else _exploration_cov(policy).clone()
         fit_metrics = weighted_ml_update(
-            task, policy, trajectories, result.weights, time_pooling=self.time_pooling
+            task, policy, trajectories, result.weights, time_pooling=self.time_pooling,
+            pool_covariance=self.pool_covariance,
         )
         if previous_cov is not None:
             fit_metrics.update(bound_entropy_loss(policy, previous_cov, self.entropy_loss_bound))
@@ -225,9 +234,33 @@ def pool_over_time(
     )
 
 
+@torch.no_grad()
+def own_step_covariance(
+    policy: Policy, x: torch.Tensor, u_total: torch.Tensor, weights: torch.Tensor,
+    noise_cov: torch.Tensor,
+) -> dict[str, float]:
+    """Refit each step's exploration covariance from its own samples, in place:
+    Σ_t = Σ_i w_ti r_ti r_tiᵀ − Σ_ε with r = ũ − μ_t(x), floored at the policy's ``min_std``
+    (ALGORITHM.md §2 step 5 with the mean already fitted).
+
+    Args:
+        x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).
+    """
+    cov, means = getattr(policy, "cov", None), getattr(policy, "means", None)
+    if not torch.is_tensor(cov) or cov.ndim != 3 or means is None:
+        raise ConfigError(
+            "algorithm.pool_covariance=false needs a policy with `means` and an exploration "
+            f"covariance `cov` (T, m, m), such as LinearGaussianPolicy; {type(policy).__name__} has not"
+        )
+    residual = u_total - means(x)  # (T, N, m)
+    total = (residual * weights[..., None]).transpose(-1, -2) @ residual
+    cov.copy_(project_psd(total - noise_cov, policy.min_std**2))
+    return {"exploration_std": float(torch.diagonal(cov, dim1=-2, dim2=-1).sqrt().mean())}
+
+
 def weighted_ml_update(
     task: Task, policy: Policy, trajectories: Trajectories, weights: torch.Tensor,
-    *, time_pooling: int = 0,
+    *, time_pooling: int = 0, pool_covariance: bool = True,
 ) -> dict[str, float]:
     """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (ALGORITHM.md §2 step 5).
 
@@ -237,6 +270,8 @@ def weighted_ml_update(
     Args:
         weights: normalised per step, shape (T, N).
         time_pooling: h; > 0 fits step t to the samples of t−h … t+h (`pool_over_time`).
+        pool_covariance: False refits each step's exploration covariance from its own
+            samples around the pooled mean (`own_step_covariance`).
 
     Returns:
         ``policy/…`` metrics of the fit and ``time/fit``.
@@ -245,8 +280,11 @@ def weighted_ml_update(
     dtype = trajectories.states.dtype
     x, u_total, weights = trajectories.states[:-1], trajectories.controls, weights.to(dtype)
     if time_pooling > 0:
-        x, u_total, weights = pool_over_time(x, u_total, weights, time_pooling)
-    fit_metrics = policy.fit(x, u_total, weights, task.noise_cov)
+        fit_metrics = policy.fit(*pool_over_time(x, u_total, weights, time_pooling), task.noise_cov)
+        if not pool_covariance:
+            fit_metrics.update(own_step_covariance(policy, x, u_total, weights, task.noise_cov))
+    else:
+        fit_metrics = policy.fit(x, u_total, weights, task.noise_cov)
     return {
         **{f"policy/{k}": v for k, v in fit_metrics.items()},
         "time/fit": time.perf_counter() - start,
