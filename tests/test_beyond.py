@@ -232,7 +232,8 @@ def test_beyond_experiments_compose(experiment, option):
     for algorithm in ("pireps", option):
         cfg = _compose(f"+experiment={experiment}", f"algorithm={algorithm}")
         parts = build(cfg)
-        assert parts["algorithm"].num_samples == (2400 if experiment == "beyond_default" else 800)
+        assert parts["algorithm"].num_samples == 800
+        assert cfg.iterations == (400 if experiment == "beyond_default" else 300)
         assert parts["task"].noise_std == (0.05 if experiment == "beyond_low_noise" else math.sqrt(0.5))
         assert (parts["algorithm"].time_pooling > 0) == (algorithm == option)
 
