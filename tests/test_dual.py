@@ -205,3 +205,20 @@ def test_dual_value_matches_the_paper_form_at_the_optimum():
         z2 = (values - (features @ theta[..., None]).squeeze(-1)) / v2[:, None]
         g2 = v2 * (torch.logsumexp(z2, -1) - math.log(z2.shape[-1])) + (v2 - 1) * EPS
         assert (g2 >= g - 1e-9 * g.abs()).all()
+
+
+def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypatch):
+    # From _SUBSAMPLE_FROM samples on, Newton starts from each problem's solution on a
+    # strided subset; the result must be the same optimum as the cold start, in fewer
+    # full-size iterations.
+    values, x = _problems(batch=3, n=40_000, dim=3)
+    features = quadratic_features(x)
+    warm = solve_dual(values, features, kl_bound=EPS)
+    _assert_identities(warm)
+    assert _feature_residual(warm, features).max() <= 1e-6
+    monkeypatch.setattr(dual_module, "_SUBSAMPLE_FROM", 10**9)  # the cold path
+    cold = solve_dual(values, features, kl_bound=EPS)
+    _assert_identities(cold)
+    torch.testing.assert_close(warm.weights, cold.weights, rtol=1e-5, atol=1e-12)
+    torch.testing.assert_close(warm.eta, cold.eta, rtol=1e-5, atol=0)
+    assert warm.iterations.sum() < cold.iterations.sum()

@@ -35,6 +35,12 @@ _INACTIVE_ETA = 1e-8
 _BETA_MAX = math.log(1e8)
 # The batched Newton solver takes the problems in groups of about this many values (B × N).
 _GROUP_ELEMENTS = 2**18
+# From this many samples on, Newton first solves each problem on an evenly strided subset of
+# _SUBSAMPLE samples, in the full problem's own scale-free coordinates, and starts the full
+# solve there: a few full-size iterations instead of 30-50 (the iteration count grows with
+# N, docs/performance.md). Smaller N (every default run) is solved exactly as before.
+_SUBSAMPLE_FROM = 32_768
+_SUBSAMPLE = 8_192
 
 
 @dataclass(frozen=True)
@@ -90,6 +96,17 @@ class _Problem:
         if self.design is not None:
             return self.design
         return torch.cat([self.phi, self.abar[..., None], torch.ones_like(self.abar)[..., None]], -1)
+
+    def samples(self, index: torch.Tensor) -> _Problem:
+        """The same problems on the samples ``index`` only, in the same coordinates (the
+        whitening, centring and scale of the full set, so a solution carries over)."""
+        design = None if self.design is None else self.design[:, index]
+        k = self.phi.shape[-1]
+        return _Problem(
+            self.abar[:, index] if design is None else design[..., k], self.scale,
+            self.phi[:, index] if design is None else design[..., :k],
+            self.centred[:, index], self.feature_std, self.kl_bound, design,
+        )
 
     def select(self, index: torch.Tensor | slice) -> _Problem:
         """The sub-batch of problems ``index`` (a slice keeps views, a LongTensor copies)."""
@@ -268,7 +285,10 @@ def _drop_rows(t: torch.Tensor, keep: torch.Tensor, in_place: bool) -> torch.Ten
     return t[: keep.numel()]
 
 
-def _solve_newton(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: float):
+def _solve_newton(
+    p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: float,
+    theta0: torch.Tensor | None = None,
+):
     """Levenberg–Marquardt damped Newton, each problem with its own damping and stopping test.
 
     The batch is compacted as problems converge, so the late iterations of the slowest
@@ -284,7 +304,8 @@ def _solve_newton(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: fl
     index = torch.arange(batch, device=device)  # the problems still being solved
     design, beta_min, inv_scale = p.augmented(), p.beta_min, 1.0 / p.scale
     owned = False  # design is the caller's until the first compaction copies it
-    theta, beta = theta_out.clone(), beta0.clone()
+    theta = theta_out.clone() if theta0 is None else theta0.clone()
+    beta = beta0.clone()
     damping = p.phi.new_full((batch,), 1e-4)
     eye = torch.eye(k + 1, dtype=theta.dtype, device=theta.device)
 
@@ -445,16 +466,7 @@ def solve_dual(
         beta = _solve_temperature(p)
         theta, iterations = zeros, torch.zeros(batch, dtype=torch.long, device=zeros.device)
     elif solver == "newton":
-        # The problems are independent: solved in groups of about _GROUP_ELEMENTS values
-        # (all 70 steps at once at N = 800), an iteration's (problems × N) temporaries stay
-        # in cache at large N, which keeps the time per sample flat (measured: 1e4 and 1e5
-        # both ~65 µs per sample for 70 duals; 2.5× that at 1e5 without the groups).
-        size = max(1, _GROUP_ELEMENTS // p.abar.shape[-1])
-        parts = [
-            _solve_newton(p.select(slice(i, i + size)), beta0[i : i + size], max_iterations, tolerance)
-            for i in range(0, batch, size)
-        ]
-        theta, beta, iterations = (torch.cat(part) for part in zip(*parts))
+        theta, beta, iterations = _solve_grouped(p, beta0, max_iterations, tolerance)
     else:
         theta, beta, iterations = _solve_lbfgs(p, beta0, max_iterations, tolerance)
 
@@ -477,6 +489,39 @@ def solve_dual(
     eta = p.scale * beta.exp()
     eta = torch.where(active & (eta > _INACTIVE_ETA), eta, torch.zeros_like(eta))
     return DualSolution(weights, eta, kl, feature_error, iterations, fallback, active, beta)
+
+
+def _solve_grouped(
+    p: _Problem, beta0: torch.Tensor, max_iterations: int, tolerance: float,
+    theta0: torch.Tensor | None = None,
+):
+    """Newton on the problems in groups of about _GROUP_ELEMENTS values (all 70 steps at
+    once at N = 800): an iteration's (problems × N) temporaries stay in cache at large N.
+    From _SUBSAMPLE_FROM samples on, each group starts from its solution on a subset
+    (`_Problem.samples`); a problem the warm start leaves unconverged is solved again cold.
+    """
+    batch, num = p.abar.shape
+    size = max(1, _GROUP_ELEMENTS // num)
+    thetas, betas, counts = [], [], []
+    for i in range(0, batch, size):
+        group, beta_g = p.select(slice(i, i + size)), beta0[i : i + size]
+        theta_g = None if theta0 is None else theta0[i : i + size]
+        if theta0 is None and num >= _SUBSAMPLE_FROM:
+            subset = torch.arange(0, num, num // _SUBSAMPLE, device=p.abar.device)
+            theta_g, beta_g, _ = _solve_grouped(group.samples(subset), beta_g, max_iterations, tolerance)
+            theta, beta, count = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
+            w, kl = _kl(_logits(group, theta, beta)[0])
+            mean_phi = (w[:, None, :] @ group.phi).squeeze(-2)  # Newton's own stopping test
+            ok = _converged(beta, group.beta_min, group.kl_bound, mean_phi, kl, tolerance)
+            if not ok.all():  # rare: solve those again from the cold start
+                redo = (~ok).nonzero().squeeze(-1)
+                t2, b2, c2 = _solve_newton(group.select(redo), beta0[i : i + size][redo], max_iterations, tolerance)
+                theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
+                count = count.index_put((redo,), count[redo] + c2)
+        else:
+            theta, beta, count = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
+        thetas.append(theta), betas.append(beta), counts.append(count)
+    return torch.cat(thetas), torch.cat(betas), torch.cat(counts)
 
 
 def _check(p: _Problem, theta: torch.Tensor, beta: torch.Tensor):
