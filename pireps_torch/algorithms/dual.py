@@ -295,6 +295,10 @@ def _solve_newton(
     problems do not pay for the finished ones; each iteration costs one weighted Gram matrix
     of the design rows (the Hessian) and one matrix-vector product (the trial point's
     logits, reused as the next iterate's when the step is accepted).
+
+    Returns:
+        θ̃ (B, k), β (B,), the iterations per problem (B,) and whether each problem met
+        the stopping test (B,); False where it stalled or ran out of iterations.
     """
     batch, _, k = p.phi.shape
     theta_out = p.phi.new_zeros(batch, k)
@@ -320,21 +324,25 @@ def _solve_newton(
     z, nu = logits(theta, beta)
     value = objective(z, nu)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
+    converged = torch.zeros(batch, dtype=torch.bool, device=device)  # done by the stopping test
+    converged_out = converged.clone()
     buffer = torch.empty_like(design)
     for _ in range(max_iterations):
         grad, hess, mean_phi, kl = _newton_system(design, theta, beta, nu, z, p.kl_bound, buffer)
-        done = done | _converged(beta, beta_min, p.kl_bound, mean_phi, kl, tol) | (damping > 1e12)
+        converged = converged | _converged(beta, beta_min, p.kl_bound, mean_phi, kl, tol)
+        done = done | converged | (damping > 1e12)
         if done.all():
             break
         if done.sum() * 4 >= done.numel():  # compact: drop the finished problems' rows
             theta_out[index[done]], beta_out[index[done]] = theta[done], beta[done]
+            converged_out[index[done]] = converged[done]
             keep = (~done).nonzero().squeeze(-1)
             design, owned = _drop_rows(design, keep, owned), True
             index, beta_min, inv_scale = index[keep], beta_min[keep], inv_scale[keep]
             theta, beta, nu, z, value, damping = (
                 t[keep] for t in (theta, beta, nu, z, value, damping)
             )
-            grad, hess, done = grad[keep], hess[keep], done[keep]
+            grad, hess, done, converged = grad[keep], hess[keep], done[keep], converged[keep]
         # At the floor of β with the gradient pushing further down, fix β (projected step).
         pinned = (beta <= beta_min + 1e-9) & (grad[:, k] > 0)
         grad[:, k] = torch.where(pinned, 0.0, grad[:, k])
@@ -357,8 +365,8 @@ def _solve_newton(
         value = torch.where(accept, new_value, value)
         damping = torch.where(accept, (damping / 3).clamp_min(1e-12), damping * 5)
         iterations[index] += (~done).long()
-    theta_out[index], beta_out[index] = theta, beta
-    return theta_out, beta_out, iterations
+    theta_out[index], beta_out[index], converged_out[index] = theta, beta, converged
+    return theta_out, beta_out, iterations, converged_out
 
 
 def _solve_lbfgs(p: _Problem, beta0: torch.Tensor, max_iterations: int, tol: float):
@@ -509,17 +517,14 @@ def _solve_grouped(
         if theta0 is None and num >= _SUBSAMPLE_FROM:
             subset = torch.arange(0, num, num // _SUBSAMPLE, device=p.abar.device)
             theta_g, beta_g, _ = _solve_grouped(group.samples(subset), beta_g, max_iterations, tolerance)
-            theta, beta, count = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
-            w, kl = _kl(_logits(group, theta, beta)[0])
-            mean_phi = (w[:, None, :] @ group.phi).squeeze(-2)  # Newton's own stopping test
-            ok = _converged(beta, group.beta_min, group.kl_bound, mean_phi, kl, tolerance)
+            theta, beta, count, ok = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
             if not ok.all():  # rare: solve those again from the cold start
                 redo = (~ok).nonzero().squeeze(-1)
-                t2, b2, c2 = _solve_newton(group.select(redo), beta0[i : i + size][redo], max_iterations, tolerance)
+                t2, b2, c2, _ = _solve_newton(group.select(redo), beta0[i : i + size][redo], max_iterations, tolerance)
                 theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
                 count = count.index_put((redo,), count[redo] + c2)
         else:
-            theta, beta, count = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
+            theta, beta, count, _ = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
         thetas.append(theta), betas.append(beta), counts.append(count)
     return torch.cat(thetas), torch.cat(betas), torch.cat(counts)
 
