@@ -72,6 +72,14 @@ def project_psd(cov: torch.Tensor, min_eigenvalue: float) -> torch.Tensor:
     return (evecs * evals[..., None, :]) @ evecs.transpose(-1, -2)
 
 
+def weighted_scatter(residual: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Σ_i w_i r_i r_iᵀ over the sample axis: residual (..., N, d), weights (..., N) → (..., d, d).
+
+    With weights summing to 1 and centred residuals, the weighted covariance.
+    """
+    return (residual * weights[..., None]).transpose(-1, -2) @ residual
+
+
 def weighted_least_squares(
     inputs: torch.Tensor, targets: torch.Tensor, weights: torch.Tensor, ridge: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -101,8 +109,7 @@ def weighted_least_squares(
     gram = gram + 1e-12 * torch.eye(design.shape[-1], dtype=design.dtype, device=design.device)
     coef = torch.linalg.solve(gram, weighted.transpose(-1, -2) @ targets).transpose(-1, -2)
     residual = targets - design @ coef.transpose(-1, -2)
-    cov = (residual * weights[..., None]).transpose(-1, -2) @ residual
-    return coef, cov
+    return coef, weighted_scatter(residual, weights)
 
 
 def gaussian_entropy(cov: torch.Tensor) -> torch.Tensor:

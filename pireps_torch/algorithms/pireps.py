@@ -15,7 +15,12 @@ import torch
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.algorithms.values import path_values
-from pireps_torch.gaussian import entropy_projection, gaussian_entropy, project_psd
+from pireps_torch.gaussian import (
+    entropy_projection,
+    gaussian_entropy,
+    project_psd,
+    weighted_scatter,
+)
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import Trajectories
 from pireps_torch.tasks.base import Task
@@ -253,7 +258,7 @@ def own_step_covariance(
             f"covariance `cov` (T, m, m), such as LinearGaussianPolicy; {type(policy).__name__} has not"
         )
     residual = u_total - means(x)  # (T, N, m)
-    total = (residual * weights[..., None]).transpose(-1, -2) @ residual
+    total = weighted_scatter(residual, weights)
     cov.copy_(project_psd(total - noise_cov, policy.min_std**2))
     return {"exploration_std": float(torch.diagonal(cov, dim1=-2, dim2=-1).sqrt().mean())}
 

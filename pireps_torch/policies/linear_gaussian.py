@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares
+from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares, weighted_scatter
 from pireps_torch.validation import check_positive, check_positive_int, resolve_dtype
 
 
@@ -124,7 +124,7 @@ class LinearGaussianPolicy(nn.Module):
         else:
             mean = (w[..., None] * u_total).sum(dim=1)  # (T, m)
             residual = u_total - mean[:, None, :]
-            total_cov = (residual * w[..., None]).transpose(-1, -2) @ residual
+            total_cov = weighted_scatter(residual, w)
             self.offset.copy_(mean)
         self.cov.copy_(project_psd(total_cov - noise_cov, self.min_std**2))
         return {"exploration_std": float(self.exploration_std.mean())}

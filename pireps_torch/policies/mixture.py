@@ -24,7 +24,7 @@ import math
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares
+from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares, weighted_scatter
 from pireps_torch.policies.base import fit_generator
 from pireps_torch.validation import (
     check_choice,
@@ -254,7 +254,7 @@ class MixturePolicy(nn.Module):
         omega = omega / mass.clamp_min(1e-300)[..., None]
         mean = omega @ x  # (T, K, n)
         centred = x[:, None] - mean[:, :, None]  # (T, K, N, n)
-        scatter = (centred * omega[..., None]).transpose(-1, -2) @ centred  # (T, K, n, n)
+        scatter = weighted_scatter(centred, omega)  # (T, K, n, n)
         scale = torch.diagonal(scatter, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)  # (T, K)
         eye_n = torch.eye(n, dtype=x.dtype, device=x.device)
         scatter = scatter + (self.ridge * scale + 1e-12)[..., None, None] * eye_n

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd
+from pireps_torch.gaussian import log_density, project_psd, weighted_scatter
 from pireps_torch.policies.base import fit_generator
 from pireps_torch.validation import (
     check_choice,
@@ -262,7 +262,7 @@ class MLPPolicy(nn.Module):
         epochs = self._adam(train, held_out, generator)
         with torch.no_grad():
             residual = u_total - self.means(x)  # (T, N, m)
-            total = (residual * w[..., None]).transpose(-1, -2) @ residual  # Cov_w, (T, m, m)
+            total = weighted_scatter(residual, w)  # Cov_w, (T, m, m)
             if self.exploration == "shared":
                 total = total.mean(0, keepdim=True).expand_as(total)
             self.cov.copy_(project_psd(total - noise_cov, self.min_std**2))
