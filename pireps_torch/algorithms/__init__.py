@@ -15,12 +15,12 @@ from pireps_torch.algorithms.pireps import (
 from pireps_torch.algorithms.values import path_values
 
 __all__ = [
-    "Algorithm",
     "PI2",
-    "PI2State",
     "PIREPS",
+    "Algorithm",
     "DualSolution",
     "ModelBasedState",
+    "PI2State",
     "PIREPSModelBased",
     "PIREPSState",
     "bound_entropy_loss",
