@@ -166,7 +166,9 @@ class PIREPS:
         start = time.perf_counter()
         result, state = self.weights(trajectories, task.temperature, state)
         dual_time = time.perf_counter() - start
-        previous_cov = None if self.entropy_loss_bound is None else _exploration_cov(policy).clone()
+        previous_cov = None
+        if self.entropy_loss_bound is not None:
+            previous_cov = _exploration_cov(policy, "entropy_loss_bound").clone()
         fit_metrics = weighted_ml_update(
             task, policy, trajectories, result.weights, time_pooling=self.time_pooling,
             pool_covariance=self.pool_covariance,
@@ -176,11 +178,12 @@ class PIREPS:
         return state, {**result.metrics, **fit_metrics, "time/dual": dual_time}
 
 
-def _exploration_cov(policy: Policy) -> torch.Tensor:
+def _exploration_cov(policy: Policy, option: str) -> torch.Tensor:
+    """The policy's exploration covariances Σ_t (T, m, m), which ``option`` works on."""
     cov = getattr(policy, "cov", None)
     if not torch.is_tensor(cov) or cov.ndim != 3:
         raise ConfigError(
-            f"algorithm.entropy_loss_bound needs a policy with an exploration covariance `cov` "
+            f"algorithm.{option} needs a policy with an exploration covariance `cov` "
             f"(T, m, m), such as LinearGaussianPolicy; {type(policy).__name__} has none"
         )
     return cov
@@ -198,7 +201,7 @@ def bound_entropy_loss(policy: Policy, previous_cov: torch.Tensor, max_loss: flo
         ``policy/entropy_projected``, the share of steps that were raised, and the mean
         exploration std after the projection.
     """
-    cov = _exploration_cov(policy)
+    cov = _exploration_cov(policy, "entropy_loss_bound")
     min_entropy = gaussian_entropy(previous_cov) - max_loss  # (T,)
     projected = min_entropy > gaussian_entropy(cov)
     cov.copy_(entropy_projection(cov, min_entropy))
@@ -251,11 +254,11 @@ def own_step_covariance(
     Args:
         x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).
     """
-    cov, means = getattr(policy, "cov", None), getattr(policy, "means", None)
-    if not torch.is_tensor(cov) or cov.ndim != 3 or means is None:
+    cov, means = _exploration_cov(policy, "pool_covariance=false"), getattr(policy, "means", None)
+    if means is None:
         raise ConfigError(
-            "algorithm.pool_covariance=false needs a policy with `means` and an exploration "
-            f"covariance `cov` (T, m, m), such as LinearGaussianPolicy; {type(policy).__name__} has not"
+            "algorithm.pool_covariance=false needs a policy with `means` (all steps' mean "
+            f"commands at once), such as LinearGaussianPolicy; {type(policy).__name__} has none"
         )
     residual = u_total - means(x)  # (T, N, m)
     total = weighted_scatter(residual, weights)
