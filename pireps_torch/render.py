@@ -47,17 +47,8 @@ def swing_up_states(
         noise: under the control noise (as the evaluation, ALGORITHM.md §5) or without it.
         generator: draws x_0 (and the noise).
     """
-    if noise:
-        return rollout(task, policy, 1, generator=generator, deterministic=True).states[:, 0]
-    x = task.initial_state(1, generator)
-    states = [x]
-    for t in range(task.horizon):
-        u = policy.mean(t, x)
-        if getattr(task, "clip_command", False):
-            u = torch.maximum(torch.minimum(u, task.torque_limit), -task.torque_limit)
-        x = task.dynamics.step(t, x, u)
-        states.append(x)
-    return torch.cat(states)
+    traj = rollout(task, policy, 1, generator=generator, deterministic=True, control_noise=noise)
+    return traj.states[:, 0]
 
 
 def _draw_arm(ax, positions: np.ndarray, first: int, last: int, cmap) -> None:

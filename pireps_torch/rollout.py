@@ -60,6 +60,7 @@ def rollout(
     *,
     generator: torch.Generator | None = None,
     deterministic: bool = False,
+    control_noise: bool = True,
 ) -> Trajectories:
     """Sample N trajectories of ``task`` under ``policy``, all in one batch.
 
@@ -69,6 +70,8 @@ def rollout(
         num_samples: N.
         generator: the only source of randomness (x_0, exploration, control noise).
         deterministic: run the mean policy (evaluation, ALGORITHM.md §5).
+        control_noise: False runs the system without its control noise (ε ≡ 0; e.g. to draw
+            the nominal movement); the densities are then those of ε = 0.
 
     Raises:
         RolloutDiverged: if a state becomes NaN or Inf (names the first such step).
@@ -78,7 +81,10 @@ def rollout(
     x = task.initial_state(num_samples, generator)
     states = x.new_empty((horizon + 1,) + x.shape)
     commands = x.new_empty((horizon, num_samples, task.action_dim))
-    noise = torch.randn(commands.shape, generator=generator, dtype=x.dtype, device=x.device) @ noise_tril.T
+    if control_noise:
+        noise = torch.randn(commands.shape, generator=generator, dtype=x.dtype, device=x.device) @ noise_tril.T
+    else:
+        noise = torch.zeros_like(commands)
     states[0] = x
     limit = task.torque_limit
     for t in range(horizon):

@@ -89,3 +89,18 @@ def test_evaluation_figures():
     assert 0.0 <= figures["success_rate"] <= 1.0
     # Hanging down, the balance error is about π.
     assert abs(figures["balance_error"] - math.pi / math.sqrt(2)) < 0.5
+
+
+def test_without_control_noise_the_mean_policy_is_stepped_by_hand():
+    task, policy = _setup(clip_command=True)
+    policy.offset.copy_(20 * torch.randn(policy.offset.shape, generator=torch.Generator().manual_seed(3),
+                                         dtype=policy.offset.dtype))  # saturates, so the clip matters
+    traj = rollout(task, policy, 3, generator=torch.Generator().manual_seed(1), deterministic=True,
+                   control_noise=False)
+    assert torch.equal(traj.noise, torch.zeros_like(traj.noise))
+    assert torch.equal(traj.controls, traj.commands)
+    x = task.initial_state(3, torch.Generator().manual_seed(1))
+    for t in range(task.horizon):
+        u = torch.maximum(torch.minimum(policy.mean(t, x), task.torque_limit), -task.torque_limit)
+        x = task.dynamics.step(t, x, u)
+    assert torch.equal(traj.states[-1], x)
