@@ -35,6 +35,13 @@ def _swing_up(num_samples=200, seed=0, **policy_kw):
     return task, policy, traj, dims
 
 
+class _FitOnly(torch.nn.Module):
+    """A policy with a fit but no exploration covariance or batched means."""
+
+    def fit(self, *args):
+        return {}
+
+
 # ---- the entropy projection -------------------------------------------------------------
 
 
@@ -102,13 +109,10 @@ def test_entropy_bound_leaves_the_mean_fit_and_an_inactive_bound_unchanged():
 
 def test_entropy_bound_refuses_a_policy_without_a_covariance():
     task, _, traj, _ = _swing_up(num_samples=20)
-
-    class NoCov(torch.nn.Module):
-        def fit(self, *args):
-            return {}
-
     with pytest.raises(ConfigError, match="entropy_loss_bound"):
-        PIREPS(num_samples=20, entropy_loss_bound=0.1).update(task, NoCov(), traj, PIREPS().init_state())
+        PIREPS(num_samples=20, entropy_loss_bound=0.1).update(
+            task, _FitOnly(), traj, PIREPS().init_state()
+        )
 
 
 # ---- time pooling of the fit --------------------------------------------------------------
@@ -187,14 +191,9 @@ def test_pooled_mean_with_own_covariance_by_hand():
 
 def test_own_covariance_refuses_a_policy_without_means():
     task, _, traj, _ = _swing_up(num_samples=20)
-
-    class NoMeans(torch.nn.Module):
-        def fit(self, *args):
-            return {}
-
     with pytest.raises(ConfigError, match="pool_covariance"):
         PIREPS(num_samples=20, time_pooling=1, pool_covariance=False).update(
-            task, NoMeans(), traj, PIREPS().init_state()
+            task, _FitOnly(), traj, PIREPS().init_state()
         )
 
 
