@@ -52,7 +52,7 @@ def _sweep(experiment: str) -> dict[str, list[str]]:
 
 
 def test_there_is_a_quick_variant_of_every_figure():
-    assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig4b", "fig5"]
+    assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig4b", "fig4b_linear", "fig5"]
     assert QUICK == [f"quick/{e}" for e in EXPERIMENTS]
 
 

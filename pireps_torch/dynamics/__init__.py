@@ -1,15 +1,20 @@
 """Batched discrete-time systems: the `Dynamics` protocol and its implementations."""
 
 from .base import Dynamics
-from .learned import LearnedLinearDynamics, LinearModels, fit_linear_models
+from .ensemble import EnsembleDynamics, MLPEnsemble, fit_ensemble
+from .learned import LearnedLinearDynamics, LinearModels, ModelDynamics, fit_linear_models
 from .linear import LinearGaussianDynamics
 from .nlink import NLinkPendulum
 
 __all__ = [
     "Dynamics",
+    "EnsembleDynamics",
     "LearnedLinearDynamics",
     "LinearGaussianDynamics",
     "LinearModels",
+    "MLPEnsemble",
+    "ModelDynamics",
     "NLinkPendulum",
+    "fit_ensemble",
     "fit_linear_models",
 ]

@@ -14,7 +14,9 @@ time steps (a Gaussian kernel over |s − t|) and forget old data (a weight per 
 and ρ = 0 it is the plain per-step least-squares / ML fit.
 
 `LearnedLinearDynamics` is a `Dynamics`: `pireps_torch.rollout.rollout` samples virtual
-trajectories from it like from any other system.
+trajectories from it like from any other system. `ModelDynamics` is what it shares with the
+other learned model, `pireps_torch.dynamics.ensemble.EnsembleDynamics` (saturation of ũ and
+clipping to the data's region around the model's own step).
 """
 
 from __future__ import annotations
@@ -125,7 +127,57 @@ def fit_linear_models(
     )
 
 
-class LearnedLinearDynamics:
+class ModelDynamics:
+    """What every learned model does around its own prediction, as a `Dynamics`.
+
+    ``step`` clips ũ to the actuators' torque limit (the real system's known saturation,
+    ALGORITHM.md §1), asks the subclass's ``_next`` for x_{t+1}, and clips that to the
+    region the real data cover, if given.
+
+    Args:
+        state_dim, action_dim: n and m.
+        noise_scale: s ≥ 0 of the model's process noise (what it scales is the subclass's).
+        torque_limit: ũ is clipped to ±limit before the model; shape (m,) or None.
+        generator: the process-noise stream when `step` is given none (`rollout` passes none).
+        dt: seconds per step (recorded only).
+        state_bounds: optional (low, high), each (T+1, n): x_{t+1} is clipped to
+            [low[t+1], high[t+1]], the region the real data cover (where the model is valid).
+    """
+
+    def __init__(
+        self,
+        *,
+        state_dim: int,
+        action_dim: int,
+        noise_scale: float,
+        torque_limit: torch.Tensor | None,
+        generator: torch.Generator | None,
+        dt: float,
+        state_bounds: tuple[torch.Tensor, torch.Tensor] | None,
+    ) -> None:
+        if noise_scale < 0:
+            raise ValueError(f"noise_scale must be >= 0, got {noise_scale!r}")
+        self.state_dim, self.action_dim, self.dt = state_dim, action_dim, float(dt)
+        self.noise_scale = float(noise_scale)
+        self.torque_limit, self.state_bounds, self.generator = torque_limit, state_bounds, generator
+
+    def _next(self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def step(
+        self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """x_{t+1} for x (..., n) and total controls ũ (..., m); returns (..., n)."""
+        if self.torque_limit is not None:
+            u = torch.maximum(torch.minimum(u, self.torque_limit), -self.torque_limit)
+        x_next = self._next(t, x, u, generator if generator is not None else self.generator)
+        if self.state_bounds is not None:
+            low, high = self.state_bounds
+            x_next = torch.maximum(torch.minimum(x_next, high[t + 1]), low[t + 1])
+        return x_next
+
+
+class LearnedLinearDynamics(ModelDynamics):
     """Fitted per-step models as a `Dynamics`: x_{t+1} = A_t x + B_t sat(ũ) + a_t + w_t.
 
     The virtual system of model-based PI-REPS. The process noise w_t ~ N(0, s² Σ_t) is the
@@ -133,13 +185,7 @@ class LearnedLinearDynamics:
 
     Args:
         models: the fit (`fit_linear_models`).
-        noise_scale: s ≥ 0.
-        torque_limit: if given, ũ is clipped to ±limit before the model (the actuators' known
-            saturation, as in the real system, ALGORITHM.md §1); shape (m,) or None.
-        generator: the process-noise stream when `step` is given none (`rollout` passes none).
-        dt: seconds per step (recorded only).
-        state_bounds: optional (low, high), each (T+1, n): x_{t+1} is clipped to
-            [low[t+1], high[t+1]], the region the real data cover (where the model is valid).
+        noise_scale, torque_limit, generator, dt, state_bounds: as `ModelDynamics`.
     """
 
     def __init__(
@@ -152,27 +198,17 @@ class LearnedLinearDynamics:
         dt: float = 1.0,
         state_bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
-        if noise_scale < 0:
-            raise ValueError(f"noise_scale must be >= 0, got {noise_scale!r}")
+        super().__init__(
+            state_dim=models.A.shape[-1], action_dim=models.B.shape[-1], noise_scale=noise_scale,
+            torque_limit=torque_limit, generator=generator, dt=dt, state_bounds=state_bounds,
+        )
         self.models = models
         self.linear = LinearGaussianDynamics(
             A=models.A, B=models.B, offset=models.offset,
             noise_cov=noise_scale**2 * models.noise_cov if noise_scale > 0 else None,
             dt=dt, dtype=models.A.dtype, device=models.A.device,
         )
-        self.torque_limit, self.state_bounds = torque_limit, state_bounds
-        self.generator = generator
-        self.state_dim, self.action_dim, self.dt = self.linear.state_dim, self.linear.action_dim, float(dt)
         self.horizon = models.A.shape[0]
 
-    def step(
-        self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
-        """x_{t+1} for x (..., n) and total controls ũ (..., m); returns (..., n)."""
-        if self.torque_limit is not None:
-            u = torch.maximum(torch.minimum(u, self.torque_limit), -self.torque_limit)
-        x_next = self.linear.step(t, x, u, generator if generator is not None else self.generator)
-        if self.state_bounds is not None:
-            low, high = self.state_bounds
-            x_next = torch.maximum(torch.minimum(x_next, high[t + 1]), low[t + 1])
-        return x_next
+    def _next(self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        return self.linear.step(t, x, u, generator)
