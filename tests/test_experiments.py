@@ -125,7 +125,7 @@ def test_plot_tool_draws_several_sweeps_together_and_filters_jobs(tmp_path, caps
     assert _tool("plot_experiment").main(args) == 0
     rows = json.loads(out.with_suffix(".json").read_text())
     # ε = 0.3 is filtered out of both sweeps; the two experiments are two curves
-    assert sorted((r["curve"], r["seeds"]) for r in rows) == [("model-based", 2), ("quick/fig3a", 2)]
+    assert sorted((r["curve"], r["seeds"]) for r in rows) == [("model-based, MLP ensemble", 2), ("quick/fig3a", 2)]
     with pytest.raises(SystemExit):
         _tool("plot_experiment").main([str(first), "--where", "algorithm.kl_bound=7"])
     assert "no job is left" in capsys.readouterr().err

@@ -44,8 +44,10 @@ LABELS = {  # the paper's names for the methods
     "pireps_pooled": "PI-REPS + time pooling",
     "pireps_beyond": "PI-REPS + pooling + entropy bound",
     "pireps_entropy": "PI-REPS + entropy bound",
-    "quick/fig4b": "model-based",
-    "fig4b": "model-based",
+    "quick/fig4b": "model-based, MLP ensemble",
+    "quick/fig4b_linear": "model-based, linear",
+    "fig4b_linear": "model-based, linear",
+    "fig4b": "model-based, MLP ensemble",
     "quick/fig1a": "model-free",
     "fig1a": "model-free",
 }
