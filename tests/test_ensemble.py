@@ -85,6 +85,7 @@ def test_virtual_sample_i_follows_member_i_mod_e(double_link_data):
     members = ensemble.predict_members(x, u)  # (3, 7, 4)
     expected = torch.stack([members[i % 3, i] for i in range(7)])
     torch.testing.assert_close(EnsembleDynamics(ensemble).step(5, x, u), expected)
+    torch.testing.assert_close(EnsembleDynamics(ensemble).step(5, x[:2], u[:2]), expected[:2])  # fewer than E
     assert not torch.allclose(members[0], members[1])  # the members differ
     # Noise is the residual std per entry; a torque limit clips ũ first.
     noisy = EnsembleDynamics(ensemble, noise_scale=2.0, generator=_generator(3)).step(5, x, u)

@@ -97,8 +97,8 @@ class MLPEnsemble:
         num, members = states.shape[0], self.members
         features = self._standardise(states, controls)
         pad = (-num) % members
-        if pad:
-            features = torch.cat([features, features[:pad]])
+        if pad:  # rows of zeros up to a multiple of E; their predictions are dropped
+            features = torch.cat([features, features.new_zeros(pad, features.shape[-1])])
         # Row j·E + e of the padded batch goes to member e.
         grouped = features.reshape(-1, members, features.shape[-1]).transpose(0, 1)  # (E, B/E, d)
         output = self._forward(grouped).transpose(0, 1).reshape(-1, states.shape[-1])[:num]
