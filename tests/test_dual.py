@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pireps_torch.algorithms import dual as dual_module
-from pireps_torch.algorithms.dual import solve_dual
+from pireps_torch.algorithms.dual import _all_finite, solve_dual
 from pireps_torch.algorithms.features import quadratic_features, state_features
 
 EPS = 0.9
@@ -150,6 +150,20 @@ def test_non_finite_values_are_refused():
     values[1, 5] = float("nan")
     with pytest.raises(ValueError, match="NaN or Inf in problems \\[1\\]"):
         solve_dual(values, state_features(x), kl_bound=EPS)
+
+
+def test_the_finite_check_names_exactly_the_bad_problems():
+    """Inf features in one problem; in another, finite values whose row sum overflows (the
+    cheap sum test flags it, the exact check clears it)."""
+    values, x = _problems(batch=3)
+    features = state_features(x)
+    features[2, 7, 0] = float("-inf")
+    with pytest.raises(ValueError, match="features contain NaN or Inf in problems \\[2\\]"):
+        solve_dual(values, features, kl_bound=EPS)
+    huge = torch.full((3, 4), 1e308, dtype=torch.float64)
+    assert _all_finite(huge).all() and not torch.isfinite(huge.sum(-1)).any()
+    huge[1, 2] = float("inf")
+    assert _all_finite(huge).tolist() == [True, False, True]
 
 
 def test_bad_arguments():

@@ -170,11 +170,19 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
 
 
 def _all_finite(x: torch.Tensor) -> torch.Tensor:
-    """Whether each row (B, M) is finite, from one min/max pass (NaN and ±Inf show there)."""
+    """Whether each row (B, M) is finite.
+
+    One sum per row finds it (a NaN or ±Inf anywhere makes the sum non-finite; a sum is
+    several times cheaper than a min/max pass at N = 1e5); only rows whose sum is not
+    finite, which may also be finite values that overflow when added, are checked exactly.
+    """
     if x.shape[-1] == 0:
         return torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
-    low, high = torch.aminmax(x, dim=-1)
-    return torch.isfinite(low) & torch.isfinite(high)
+    finite = torch.isfinite(x.sum(dim=-1))
+    if not bool(finite.all()):
+        suspect = (~finite).nonzero().squeeze(-1)
+        finite[suspect] = torch.isfinite(x[suspect]).all(dim=-1)
+    return finite
 
 
 def _whiten(centred: torch.Tensor, cov: torch.Tensor, feature_std: torch.Tensor) -> torch.Tensor:
