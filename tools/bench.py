@@ -21,7 +21,10 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
 - ``train``: wall time of the default ``pireps-train`` run (100 iterations, evaluations,
   logging, checkpoints), eager and with ``task.compile=true`` (compile time included).
 - ``scaling``: iteration time and peak memory against N (1e2 … 1e5, double link) and against
-  the number of links (2, 4, 7; N = 800), each point in a fresh process.
+  the number of links (2, 4, 7; N = 800), each point the median of ``--scaling-processes``
+  fresh processes (default 3) that all time the same (second) iteration, with the fastest
+  process beside it: on a shared machine the spread between processes is larger than the
+  effect being measured.
 
 mujoco and scipy are needed only for the reference rows (``pip install -e '.[bench]'``);
 without them those rows say so. Timings are medians of ``--repeats`` runs after a warm-up.
@@ -58,6 +61,10 @@ def _preparse() -> argparse.Namespace:
     parser.add_argument("--cold-compile", action="store_true", help="fresh inductor cache")
     parser.add_argument(
         "--scaling-samples", default="100,1000,10000,100000", help="N of the scaling rows"
+    )
+    parser.add_argument(
+        "--scaling-processes", type=int, default=3,
+        help="fresh processes per scaling point (median and best are reported)",
     )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one scaling point
     return parser.parse_args()
@@ -398,26 +405,38 @@ def _child(spec: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
     base = _memory_mb("VmRSS")
-    repeats = 3 if num <= 10_000 else 1
-    phases, _ = _iteration_phases(task, policy, num, repeats, device, warmup=1)
+    # One warm-up iteration, then the second one is measured: the same iteration (and so the
+    # same policy, nearly the same duals) at every N; --scaling-processes repeats the point.
+    phases, _ = _iteration_phases(task, policy, num, 1, device, warmup=1)
     peak = _memory_mb("VmHWM")
     cuda = torch.cuda.max_memory_allocated() / 2**20 if device.startswith("cuda") else None
     print(json.dumps({**phases, "base_mb": base, "peak_mb": peak, "cuda_peak_mb": cuda}))
 
 
 def _point(num: int, links: int, device: str, dtype: str = "float64", fused: bool = False):
+    """The scaling point in ``--scaling-processes`` fresh processes: the median of each
+    phase, the peak memory's maximum, and the fastest process's total as ``best``."""
     spec = f"{num}:{links}:{device}:{dtype}:{int(fused)}"
-    done = subprocess.run(
-        [sys.executable, __file__, "--child", spec], capture_output=True, text=True
-    )
-    if done.returncode != 0:
-        return None
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    runs = []
+    for _ in range(ARGS.scaling_processes):
+        done = subprocess.run(
+            [sys.executable, __file__, "--child", spec], capture_output=True, text=True
+        )
+        if done.returncode != 0:
+            return None
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    point = {k: statistics.median(r[k] for r in runs) for k in ("rollout", "dual", "fit", "total")}
+    point["best"] = min(r["total"] for r in runs)
+    for k in ("base_mb", "peak_mb"):
+        point[k] = max(r[k] for r in runs)
+    cuda = [r["cuda_peak_mb"] for r in runs if r["cuda_peak_mb"] is not None]
+    point["cuda_peak_mb"] = max(cuda) if cuda else None
+    return point
 
 
 def bench_scaling(device: str, samples: list[int]) -> None:
-    print("## Scaling: one iteration against N (double link) and links (N = 800), "
-          "each point in a fresh process\n")
+    print("## Scaling: one iteration against N (double link) and links (N = 800); each point "
+          f"the median of {ARGS.scaling_processes} fresh processes, each timing its second iteration\n")
     rows, first = [], None
     for num in samples:
         r = _point(num, 2, device)
@@ -425,21 +444,22 @@ def bench_scaling(device: str, samples: list[int]) -> None:
             rows.append([f"{num:,}", "2", "failed", "", "", "", "", ""])
             continue
         first = first or (num, r["total"])
-        per = r["total"] / num * 1e6
+        per, best = r["total"] / num * 1e6, r["best"] / num * 1e6
         mem = f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"
         if r["cuda_peak_mb"] is not None:
             mem += f", GPU {r['cuda_peak_mb']:.0f}"
         rows.append([f"{num:,}", "2", f"{r['total']:.3f}", f"{r['rollout']:.3f}",
-                     f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{per:.1f}", mem])
+                     f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{per:.1f} ({best:.1f})", mem])
     for links in (4, 7):
         r = _point(800, links, device)
         if r is None:
             rows.append(["800", str(links), "failed", "", "", "", "", ""])
             continue
         rows.append(["800", str(links), f"{r['total']:.3f}", f"{r['rollout']:.3f}",
-                     f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{r['total'] / 800 * 1e6:.1f}",
+                     f"{r['dual']:.3f}", f"{r['fit']:.4f}",
+                     f"{r['total'] / 800 * 1e6:.1f} ({r['best'] / 800 * 1e6:.1f})",
                      f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"])
-    _table(["N", "links", "iteration s", "rollout", "dual", "fit", "µs per sample",
+    _table(["N", "links", "iteration s", "rollout", "dual", "fit", "µs per sample (best process)",
             "peak RSS MB (over the process's start)"], rows)
 
 
