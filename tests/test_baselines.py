@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from helpers import compose_config as _compose
 
 from pireps_torch.algorithms import PI2, PIREPS, pi2_weights
 from pireps_torch.policies import LinearGaussianPolicy
@@ -22,10 +22,6 @@ ALGORITHMS = sorted(p.stem for p in (CONF / "algorithm").glob("*.yaml"))
 METHODS = sorted(p.stem for p in (CONF / "experiment" / "method").glob("*.yaml"))
 OPEN_LOOP = {"pi2_open_loop": "policy=linear_gaussian_open_loop"}
 
-
-def _compose(*overrides: str):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def test_pi2_weights_equal_the_range_scaled_formula_by_hand():

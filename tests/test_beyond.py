@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from helpers import compose_config as _compose
 
 from pireps_torch.algorithms import PIREPS, pool_over_time
 from pireps_torch.gaussian import entropy_projection, gaussian_entropy
@@ -21,10 +21,6 @@ from pireps_torch.validation import ConfigError
 CONF = Path(__file__).resolve().parents[1] / "conf"
 F64 = torch.float64
 
-
-def _compose(*overrides: str, hydra: bool = False):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides), return_hydra_config=hydra)
 
 
 def _swing_up(num_samples=200, seed=0, **policy_kw):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from helpers import compose_config as _compose
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pireps_torch.checkpoint import load_checkpoint, load_policy
@@ -21,10 +21,6 @@ TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml"))
 ALGORITHMS = sorted(p.stem for p in (CONF / "algorithm").glob("*.yaml"))
 POLICIES = sorted(p.stem for p in (CONF / "policy").glob("*.yaml"))
 
-
-def _compose(*overrides: str):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 @pytest.mark.parametrize("task", TASKS)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from helpers import compose_config as _compose
 
 from pireps_torch.algorithms.model_based import PIREPSModelBased
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
@@ -122,10 +122,6 @@ LQ = ("task=linear_quadratic", "task.horizon=12", "eval_samples=16", "eval_every
       "algorithm.ensemble_hidden=16", "algorithm.ensemble_initial_steps=60", "algorithm.ensemble_steps=20",
       "algorithm.ensemble_batch_size=32")
 
-
-def _compose(*overrides: str):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def test_fig4b_uses_the_ensemble_and_fig4b_linear_the_papers_models():

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from helpers import compose_config as _compose
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
 from pireps_torch.policies import LinearGaussianPolicy
@@ -33,10 +33,6 @@ def _tool(name: str):
     spec.loader.exec_module(module)
     return module
 
-
-def _compose(*overrides: str, hydra: bool = False):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides), return_hydra_config=hydra)
 
 
 def _sweep(experiment: str) -> dict[str, list[str]]:

@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
+from helpers import compose_config as _compose
 
 from pireps_torch.algorithms.model_based import PIREPSModelBased, VirtualTask
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
@@ -139,10 +139,6 @@ LQ = ("task=linear_quadratic", "task.horizon=12", "eval_samples=16", "eval_every
       "algorithm=pireps_model_based", "algorithm.initial_episodes=10", "algorithm.num_samples=4",
       "algorithm.virtual_samples=200")
 
-
-def _compose(*overrides: str):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def test_the_config_builds_the_paper_protocol():

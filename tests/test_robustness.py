@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import pytest
 import torch
+from helpers import compose_config as _compose
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.types import RunMode
@@ -76,10 +77,6 @@ def _one_math_thread():
     yield
     torch.set_num_threads(before)
 
-
-def _compose(*overrides: str):
-    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        return compose(config_name="config", overrides=list(overrides))
 
 
 def _env() -> dict[str, str]:
