@@ -7,6 +7,7 @@ import json
 import pytest
 import torch
 from helpers import compose_config as _compose
+from helpers import interrupt_then_resume
 
 from pireps_torch.algorithms.model_based import PIREPSModelBased
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
@@ -169,13 +170,7 @@ def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
     weights = checkpoint["algorithm_state"]["model"]
     assert tuple(weights["w1"].shape) == (3, 3, 16)  # (E, n + m, hidden): no angles here
 
-    def interrupt(iteration, metrics):
-        if iteration == 3:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        make_trainer(cfg, tmp_path / "run").run(callback=interrupt)
-    make_trainer(cfg, tmp_path / "run").run()  # resume=auto from the checkpoint of iteration 2
+    interrupt_then_resume(cfg, tmp_path / "run", after=3)  # resumes from the checkpoint of iteration 2
     resumed = load_checkpoint(tmp_path / "run")
     for key, value in checkpoint["policy_state"].items():
         assert torch.equal(value, resumed["policy_state"][key]), key

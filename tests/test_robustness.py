@@ -22,6 +22,7 @@ from typing import NamedTuple
 import pytest
 import torch
 from helpers import compose_config as _compose
+from helpers import interrupt_then_resume
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.types import RunMode
@@ -256,15 +257,8 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_result(tmp_path):
     cfg = _compose(*LQ, "iterations=7", "checkpoint_every=3", "algorithm.dual_max_iterations=3")
     make_trainer(cfg, tmp_path / "reference").run()
 
-    def interrupt(iteration, metrics):
-        if iteration == 5:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        make_trainer(cfg, tmp_path / "run").run(callback=interrupt)
-    interrupted = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    interrupted, summary = interrupt_then_resume(cfg, tmp_path / "run", after=5)
     assert interrupted["status"] == "interrupted" and interrupted["checkpoint_iteration"] == 3
-    summary = make_trainer(cfg, tmp_path / "run").run()  # resume=auto: its own checkpoint
 
     assert summary["status"] == "completed" and summary["resumed_from"] == [3]
     _assert_same_policy(_policy_state(tmp_path / "run"), _policy_state(tmp_path / "reference"))
