@@ -72,7 +72,8 @@ def _training_failed(message: str, iteration: int, checkpoint: int | None) -> Tr
 
 def check_compatible(*, task: Task, policy: Policy, algorithm: Algorithm) -> None:
     """The parts fit together: the policy covers the task's horizon and dimensions, on the
-    task's dtype and device, and the algorithm has what the trainer calls.
+    task's dtype and device, the algorithm has what the trainer calls, and an algorithm with
+    a ``check_task(task)`` accepts the task.
 
     Raises:
         ConfigError: naming the mismatched settings.
@@ -89,6 +90,8 @@ def check_compatible(*, task: Task, policy: Policy, algorithm: Algorithm) -> Non
                 f"policy.{name}={have!r} does not fit the task, whose {name} is {want}; "
                 f"leave policy.{name} unset, the policy takes it from the task"
             )
+    if hasattr(algorithm, "check_task"):
+        algorithm.check_task(task)
     probe = task.initial_state(2, torch.Generator(task.noise_cov.device).manual_seed(0))
     tensors = [t for t in policy.state_dict().values() if torch.is_tensor(t) and t.is_floating_point()]
     if tensors and (tensors[0].dtype, tensors[0].device) != (probe.dtype, probe.device):

@@ -113,6 +113,8 @@ def test_the_state_round_trips_and_a_mismatched_warm_start_is_refused(double_lin
         MLPEnsemble.from_state_dict({"w1": ensemble.weights["w1"]})
     with pytest.raises(ValueError, match=r"angle_dims must be in \[0, 4\]"):
         _small_fit(train.states, train.controls, angle_dims=5)
+    with pytest.raises(ValueError, match="at least 2 transitions"):
+        _small_fit(train.states[:2, :1], train.controls[:1, :1])
 
 
 # ---- the algorithm with model=ensemble ---------------------------------------------------------
@@ -158,6 +160,11 @@ def test_angle_dims_default_to_the_tasks_joint_angles():
     assert PIREPSModelBased(model="ensemble", angle_dims=1)._angle_dims(SwingUpTask(num_links=4)) == 1
 
 
+def test_too_many_angle_dims_are_refused_before_the_run():
+    with pytest.raises(ConfigError, match=r"angle_dims=5 exceeds the task's state_dim=4"):
+        build(_compose("algorithm=pireps_model_based", "algorithm.model=ensemble", "algorithm.angle_dims=5"))
+
+
 def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
     cfg = _compose(*LQ, "iterations=5", "checkpoint_every=2", "algorithm.virtual_updates=2")
     summary = make_trainer(cfg, tmp_path / "reference").run()
@@ -166,6 +173,10 @@ def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
     assert [row["train/samples"] for row in history] == [0, 10, 14, 18, 22, 26]
     assert "model/disagreement" not in history[1]  # nothing held out before the first fit
     assert all(row["model/prediction_error"] > 0 and row["model/disagreement"] > 0 for row in history[2:])
+    single = _compose(*LQ, "iterations=2", "algorithm.ensemble_members=1")
+    make_trainer(single, tmp_path / "single").run()
+    last = json.loads((tmp_path / "single" / "metrics.json").read_text())["history"][-1]
+    assert last["model/disagreement"] == 0.0  # one member: no spread (not NaN)
     checkpoint = load_checkpoint(tmp_path / "reference")
     weights = checkpoint["algorithm_state"]["model"]
     assert tuple(weights["w1"].shape) == (3, 3, 16)  # (E, n + m, hidden): no angles here

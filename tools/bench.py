@@ -67,7 +67,10 @@ def _preparse() -> argparse.Namespace:
         help="fresh processes per scaling point (median and best are reported)",
     )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one scaling point
-    return parser.parse_args()
+    args = parser.parse_args()
+    if args.scaling_processes < 1:
+        parser.error(f"--scaling-processes must be at least 1, got {args.scaling_processes}")
+    return args
 
 
 ARGS = _preparse()
@@ -427,8 +430,8 @@ def _point(num: int, links: int, device: str, dtype: str = "float64", fused: boo
         runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
     point = {k: statistics.median(r[k] for r in runs) for k in ("rollout", "dual", "fit", "total")}
     point["best"] = min(r["total"] for r in runs)
-    for k in ("base_mb", "peak_mb"):
-        point[k] = max(r[k] for r in runs)
+    worst = max(runs, key=lambda r: r["peak_mb"] - r["base_mb"])  # one run's own base and peak
+    point["base_mb"], point["peak_mb"] = worst["base_mb"], worst["peak_mb"]
     cuda = [r["cuda_peak_mb"] for r in runs if r["cuda_peak_mb"] is not None]
     point["cuda_peak_mb"] = max(cuda) if cuda else None
     return point
@@ -437,13 +440,12 @@ def _point(num: int, links: int, device: str, dtype: str = "float64", fused: boo
 def bench_scaling(device: str, samples: list[int]) -> None:
     print("## Scaling: one iteration against N (double link) and links (N = 800); each point "
           f"the median of {ARGS.scaling_processes} fresh processes, each timing its second iteration\n")
-    rows, first = [], None
+    rows = []
     for num in samples:
         r = _point(num, 2, device)
         if r is None:
             rows.append([f"{num:,}", "2", "failed", "", "", "", "", ""])
             continue
-        first = first or (num, r["total"])
         per, best = r["total"] / num * 1e6, r["best"] / num * 1e6
         mem = f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"
         if r["cuda_peak_mb"] is not None:

@@ -170,7 +170,7 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
 
 
 def _all_finite(x: torch.Tensor) -> torch.Tensor:
-    """Whether each row (B, M) is finite.
+    """Whether each row of a 2-D x (B, M) is finite, shape (B,).
 
     One sum per row finds it (a NaN or ±Inf anywhere makes the sum non-finite; a sum is
     several times cheaper than a min/max pass at N = 1e5); only rows whose sum is not

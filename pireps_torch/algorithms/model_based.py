@@ -245,6 +245,15 @@ class PIREPSModelBased:
             time_bandwidth=self.time_bandwidth, ridge=self.ridge,
         )
 
+    def check_task(self, task: Task) -> None:
+        """Refuse a task the model cannot be fitted to, before anything runs (the trainer
+        calls this in `check_compatible`)."""
+        if self.model == "ensemble" and self._angle_dims(task) > task.state_dim:
+            raise ConfigError(
+                f"angle_dims={self._angle_dims(task)} exceeds the task's state_dim={task.state_dim}; "
+                f"expected at most {task.state_dim} (null: the task's joint angles)"
+            )
+
     def _angle_dims(self, task: Task) -> int:
         if self.angle_dims is not None:
             return self.angle_dims
@@ -292,7 +301,8 @@ class PIREPSModelBased:
         if isinstance(model, MLPEnsemble):
             members = model.predict_members(x.reshape(-1, x.shape[-1]), inputs.reshape(-1, inputs.shape[-1]))
             predicted = members.mean(dim=0).reshape(x.shape)
-            metrics[f"{MODEL_TAG}disagreement"] = float(members.std(dim=0).norm(dim=-1).mean())
+            spread = members.std(dim=0, correction=0)  # 0 for a single member, not NaN
+            metrics[f"{MODEL_TAG}disagreement"] = float(spread.norm(dim=-1).mean())
         else:
             predicted = model.predict(x, inputs)
         error = (predicted - x_next).norm(dim=-1)  # (T, N)

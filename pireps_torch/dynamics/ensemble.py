@@ -164,8 +164,8 @@ def fit_ensemble(
         states: x_0 … x_T, shape (T+1, M, n).
         controls: the inputs ũ_t the model sees (already saturated if the system saturates),
             shape (T, M, m).
-        generator: the only randomness (initial weights, bootstrap, minibatches); its device
-            is where training runs.
+        generator: the only randomness (initial weights, bootstrap, minibatches); on the
+            device of ``states``, where training runs.
         previous: warm start from these weights (members, hidden and angle_dims must match);
             None starts from fresh ones.
         members, hidden: E and the width of both hidden layers.
@@ -183,6 +183,16 @@ def fit_ensemble(
         )
     if not 0 <= angle_dims <= n:
         raise ValueError(f"angle_dims must be in [0, {n}] for {n} state entries, got {angle_dims}")
+    if (states.shape[0] - 1) * states.shape[1] < 2:
+        raise ValueError(
+            f"fit_ensemble needs at least 2 transitions to standardise its data, got "
+            f"T={states.shape[0] - 1} x M={states.shape[1]}"
+        )
+    if generator.device != states.device:
+        raise ValueError(
+            f"the generator is on {generator.device} but the data are on {states.device}; "
+            "training runs where the data are"
+        )
     x = states[:-1].reshape(-1, n)
     features = encode_inputs(x, controls.reshape(-1, m), angle_dims).float()
     delta = (states[1:] - states[:-1]).reshape(-1, n).float()
