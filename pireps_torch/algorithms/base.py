@@ -13,6 +13,11 @@ from pireps_torch.tasks.base import Task
 class Algorithm(Protocol):
     """An update rule that turns a batch of trajectories into a new policy.
 
+    Two optional methods, which the trainer calls where an algorithm defines them:
+    ``rollouts_at(iteration) -> int`` (trajectories to collect at that iteration, instead of
+    ``num_samples``; model-based PI-REPS) and ``check_task(task)`` (raise `ConfigError` for
+    a task the algorithm cannot work on, before anything runs).
+
     Attributes:
         num_samples: N trajectories per iteration.
     """
