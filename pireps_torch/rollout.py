@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from pireps_torch.dynamics.base import clip_torque
 from pireps_torch.gaussian import log_density
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
@@ -92,7 +93,7 @@ def rollout(
         commands[t] = u
         applied = u + noise[t]
         if task.clip_command:  # the toolbox: saturate the command, then add the noise
-            applied = torch.maximum(torch.minimum(u, limit), -limit) + noise[t]
+            applied = clip_torque(u, limit) + noise[t]
         x = dynamics.step(t, x, applied)
         states[t + 1] = x
     # One reduction finds out whether anything diverged (a NaN or Inf anywhere makes the

@@ -181,6 +181,7 @@ def test_a_run_counts_real_episodes_logs_the_model_and_resumes_exactly(tmp_path)
     checkpoint = load_checkpoint(tmp_path / "reference")
     state = checkpoint["algorithm_state"]
     assert tuple(state["states"].shape) == (13, 26, 2) and state["updates"] == 10
+    assert tuple(state["model"]["A"].shape) == (12, 2, 2)  # the last fit, kept for the next update
     assert state["batch"].tolist() == [0] * 10 + [1] * 4 + [2] * 4 + [3] * 4 + [4] * 4
 
     interrupt_then_resume(cfg, tmp_path / "run", after=3)  # resumes from the checkpoint of iteration 2

@@ -4,8 +4,8 @@ The real trajectories only train the models; the policy learns from virtual ones
 iteration the trainer hands over the newest real batch (``rollouts_at``: ``initial_episodes``
 at iteration 1, ``num_samples`` after), and `PIREPSModelBased.update`
 
-1. measures the current models' one-step prediction error on that batch (held out: it has not
-   joined the training data yet; ``train/model_…`` metrics),
+1. measures the last fit's one-step prediction error on that batch (held out: it has not
+   joined the training data yet; ``model/…`` metrics),
 2. adds it to the buffer of all real transitions and refits the model: with
    ``model="linear"`` (the paper's) one linear-Gaussian model per time step
    (`pireps_torch.dynamics.learned.fit_linear_models`), old batches down-weighted by
@@ -30,6 +30,7 @@ from typing import Any
 import torch
 
 from pireps_torch.algorithms.pireps import PIREPS, PIREPSState
+from pireps_torch.dynamics.base import clip_torque
 from pireps_torch.dynamics.ensemble import EnsembleDynamics, MLPEnsemble, fit_ensemble
 from pireps_torch.dynamics.learned import (
     LearnedLinearDynamics,
@@ -67,8 +68,9 @@ class ModelBasedState:
         controls: their total controls ũ_t, (T, M, m).
         batch: the iteration that collected each trajectory, (M,) int64.
         updates: PI-REPS updates done so far (the virtual stream's counter).
-        model: the ensemble's weights after the last fit (`MLPEnsemble.state_dict`); empty
-            for the linear models, which are refitted from the buffer.
+        model: the last fit as plain tensors (`LinearModels.state_dict` or
+            `MLPEnsemble.state_dict`); empty before the first. The next update measures its
+            held-out error with it, and the ensemble's next fit starts from it.
         pireps: the inner PI-REPS state.
     """
 
@@ -218,15 +220,14 @@ class PIREPSModelBased:
         return getattr(task.dynamics, "torque_limit", None) if self.saturate else None
 
     def _inputs(self, task: Task, controls: torch.Tensor) -> torch.Tensor:
-        limit = self._limit(task)
-        return controls if limit is None else torch.maximum(torch.minimum(controls, limit), -limit)
+        return clip_torque(controls, self._limit(task))
 
     def fit(self, task: Task, state: ModelBasedState) -> LinearModels | MLPEnsemble:
         """The model of the real buffer of ``state``: linear models refitted with forgetting,
         or the ensemble trained further from ``state.model`` (fresh if that is empty)."""
         inputs = self._inputs(task, state.controls)
         if self.model == "ensemble":
-            fits = int(state.batch.max()) if state.num_real else 0  # 0 at the first fit
+            fits = int(state.batch.max())  # 0 at the first fit
             generator = torch.Generator(device=state.states.device).manual_seed(
                 self.seed * VIRTUAL_SEED_STRIDE + FIT_SEED_OFFSET + fits
             )
@@ -259,20 +260,20 @@ class PIREPSModelBased:
             return self.angle_dims
         return int(getattr(task.dynamics, "num_links", 0))
 
-    def current_model(self, task: Task, state: ModelBasedState) -> LinearModels | MLPEnsemble:
-        """The model the last update used (rebuilt from the buffer, or the stored ensemble)."""
-        if self.model == "ensemble":
-            return MLPEnsemble.from_state_dict(state.model)
-        return self.fit(task, state)
+    def current_model(self, state: ModelBasedState) -> LinearModels | MLPEnsemble:
+        """The model the last update fitted (stored in ``state.model``)."""
+        kind = MLPEnsemble if self.model == "ensemble" else LinearModels
+        return kind.from_state_dict(state.model)
 
     def dynamics(
-        self, task: Task, model: LinearModels | MLPEnsemble, state: ModelBasedState,
-        generator: torch.Generator,
+        self, task: Task, model: LinearModels | MLPEnsemble,
+        bounds: tuple[torch.Tensor, torch.Tensor] | None, generator: torch.Generator,
     ) -> ModelDynamics:
-        """The virtual system of ``model``, with the configured noise, saturation and bounds."""
+        """The virtual system of ``model``, with the configured noise and saturation, and
+        ``bounds`` (`state_bounds`) on its states."""
         kwargs = {
             "noise_scale": self.model_noise_scale, "torque_limit": self._limit(task),
-            "generator": generator, "dt": task.dynamics.dt, "state_bounds": self.state_bounds(state),
+            "generator": generator, "dt": task.dynamics.dt, "state_bounds": bounds,
         }
         if isinstance(model, MLPEnsemble):
             return EnsembleDynamics(model, **kwargs)
@@ -338,20 +339,20 @@ class PIREPSModelBased:
         if state.num_real:
             state = replace(state, states=state.states.to(device), controls=state.controls.to(device),
                             batch=state.batch.to(device), model={k: v.to(device) for k, v in state.model.items()})
-            metrics.update(self.prediction_error(task, self.current_model(task, state), trajectories))
+            metrics.update(self.prediction_error(task, self.current_model(state), trajectories))
         state = append_batch(state, trajectories)
         model = self.fit(task, state)
-        if isinstance(model, MLPEnsemble):
-            state = replace(state, model=model.state_dict())
+        state = replace(state, model=model.state_dict())
         metrics.update(self._train_metrics(task, model, state))
         metrics[f"{MODEL_TAG}real_episodes"] = float(state.num_real)
         metrics["time/model"] = time.perf_counter() - start
         pireps_state, updates = state.pireps, state.updates
+        bounds = self.state_bounds(state)
         for _ in range(self.virtual_updates):
             generator = torch.Generator(device=device).manual_seed(
                 self.seed * VIRTUAL_SEED_STRIDE + updates
             )
-            dynamics = self.dynamics(task, model, state, generator)
+            dynamics = self.dynamics(task, model, bounds, generator)
             virtual = rollout(VirtualTask(task, dynamics), policy, self.virtual_samples, generator=generator)
             pireps_state, update_metrics = self.pireps.update(task, policy, virtual, pireps_state)
             updates += 1

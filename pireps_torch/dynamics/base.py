@@ -44,3 +44,11 @@ class Dynamics(Protocol):
             x_{t+1}, shape (..., n).
         """
         ...
+
+
+def clip_torque(u: torch.Tensor, limit: torch.Tensor | None) -> torch.Tensor:
+    """sat(ũ) = clip(ũ, −limit, limit) per entry, the identity without a limit (ALGORITHM.md §1).
+
+    Shapes: u (..., m), limit (m,) or None → (..., m).
+    """
+    return u if limit is None else torch.maximum(torch.minimum(u, limit), -limit)

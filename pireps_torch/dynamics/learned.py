@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
+from pireps_torch.dynamics.base import clip_torque
 from pireps_torch.dynamics.linear import LinearGaussianDynamics
 
 
@@ -49,6 +50,20 @@ class LinearModels:
         Shapes: states (T, N, n) (x_0 … x_{T−1}), controls (T, N, m) → (T, N, n).
         """
         return states @ self.A.mT + controls @ self.B.mT + self.offset[:, None, :]
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Plain tensors only (checkpointable with ``weights_only=True``)."""
+        return {name: getattr(self, name) for name in _LINEAR_FIELDS}
+
+    @classmethod
+    def from_state_dict(cls, plain: dict[str, torch.Tensor]) -> LinearModels:
+        missing = [k for k in _LINEAR_FIELDS if k not in plain]
+        if missing:
+            raise ValueError(f"a LinearModels state needs the entries {missing}, it has {sorted(plain)}")
+        return cls(**{k: plain[k] for k in _LINEAR_FIELDS})
+
+
+_LINEAR_FIELDS = ("A", "B", "offset", "noise_cov", "effective_samples")
 
 
 def time_kernel(horizon: int, bandwidth: float, *, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
@@ -168,8 +183,7 @@ class ModelDynamics:
         self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         """x_{t+1} for x (..., n) and total controls ũ (..., m); returns (..., n)."""
-        if self.torque_limit is not None:
-            u = torch.maximum(torch.minimum(u, self.torque_limit), -self.torque_limit)
+        u = clip_torque(u, self.torque_limit)
         x_next = self._next(t, x, u, generator if generator is not None else self.generator)
         if self.state_bounds is not None:
             low, high = self.state_bounds
