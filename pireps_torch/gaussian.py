@@ -11,6 +11,56 @@ import torch
 _COLUMNWISE_MAX_DIM = 4
 
 
+# Below this many values torch.randn's scalar float64 kernel is as fast as the transform's
+# dozen small ops; the chunk keeps the transform's temporaries small enough to be reused.
+_FAST_NORMAL_MIN_SIZE = 4096
+_FAST_NORMAL_CHUNK = 1 << 18
+
+
+def standard_normal(
+    shape: tuple[int, ...],
+    *,
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """Draws of N(0, 1), the values of ``torch.randn`` to within an ulp, faster for CPU float64.
+
+    torch's CPU kernel draws float64 normals through a scalar loop (about 20 ns a value,
+    on one thread; float32 is vectorised). For CPU float64 tensors of at least
+    ``_FAST_NORMAL_MIN_SIZE`` values this draws the same uniforms (``torch.rand`` consumes
+    the generator exactly as that kernel does) and applies the same Box–Muller transform,
+    vectorised and threaded: in each block of 16 uniforms u, the first 8 give the radii
+    r = √(−2 log(1 − u)) and the last 8 the angles θ = 2πu, and the block becomes
+    (r cos θ, r sin θ). The values agree with ``torch.randn``'s to within one ulp (the
+    vectorised log, sin and cos round differently for about 1% of them) and the generator
+    ends in the same state, so streams stay aligned. Other dtypes, devices and small
+    sizes call ``torch.randn`` itself.
+    """
+    device = torch.device(device)
+    size = math.prod(shape)
+    if dtype != torch.float64 or device.type != "cpu" or size < _FAST_NORMAL_MIN_SIZE:
+        return torch.randn(shape, generator=generator, dtype=dtype, device=device)
+    values = torch.rand(size, generator=generator, dtype=dtype)
+    full = size - size % 16
+    for start in range(0, full, _FAST_NORMAL_CHUNK):
+        _box_muller_(values[start : min(start + _FAST_NORMAL_CHUNK, full)])
+    if full < size:  # as torch.randn: the last 16 values again, from 16 fresh uniforms
+        tail = torch.rand(16, generator=generator, dtype=dtype)
+        _box_muller_(tail)
+        values[-16:] = tail
+    return values.view(shape)
+
+
+def _box_muller_(uniforms: torch.Tensor) -> None:
+    """Blocks of 16 uniforms → 16 standard normals, in place (see `standard_normal`)."""
+    blocks = uniforms.view(-1, 2, 8)
+    theta = blocks[:, 1] * (2.0 * math.pi)
+    radius = torch.rsub(blocks[:, 0], 1.0).log_().mul_(-2.0).sqrt_()
+    torch.mul(radius, torch.cos(theta), out=blocks[:, 0])
+    torch.mul(radius, theta.sin_(), out=blocks[:, 1])
+
+
 def log_density(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
     """log N(r; 0, L Lᵀ) for a residual r = y − mean.
 
@@ -40,7 +90,9 @@ def log_density(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tenso
         flat = residual.reshape(batch, -1, m).transpose(-1, -2)  # (B, m, M)
         white = torch.linalg.solve_triangular(scale_tril, flat, upper=False)
         maha = (white**2).sum(dim=-2).reshape(residual.shape[:-1])
-    return torch.sub(-0.5 * maha, log_det + 0.5 * m * math.log(2 * math.pi))
+    # In place on the fresh Mahalanobis term (also under autograd: neither op needs its
+    # input's value for the backward pass), one temporary fewer per pass at large N.
+    return maha.mul_(-0.5).sub_(log_det + 0.5 * m * math.log(2 * math.pi))
 
 
 def _mahalanobis_columnwise(residual: torch.Tensor, scale_tril: torch.Tensor) -> torch.Tensor:
@@ -53,10 +105,12 @@ def _mahalanobis_columnwise(residual: torch.Tensor, scale_tril: torch.Tensor) ->
     cols = residual.unbind(-1)
     maha = None
     for i in range(m):
+        # In place on fresh temporaries, safe under autograd (a product's backward needs its
+        # inputs, not its output): at large N every fresh (B, …) array costs a first touch.
         white = cols[0] * inverse[..., i, 0].reshape(shape)
         for j in range(1, i + 1):
-            white = torch.addcmul(white, cols[j], inverse[..., i, j].reshape(shape))
-        maha = white.square() if maha is None else torch.addcmul(maha, white, white)
+            white.addcmul_(cols[j], inverse[..., i, j].reshape(shape))
+        maha = white.square() if maha is None else maha.addcmul_(white, white)
     return maha
 
 
@@ -98,17 +152,25 @@ def weighted_least_squares(
         (coef (B, m, n+1) with the intercept in column 0, weighted residual covariance
         Σ_i w_i r_i r_iᵀ (B, m, m)).
     """
-    design = torch.cat([torch.ones_like(inputs[..., :1]), inputs], dim=-1)  # (B, N, n+1)
-    weighted = design * weights[..., None]
-    gram = weighted.transpose(-1, -2) @ design  # (B, n+1, n+1)
+    # The Gram matrix of the design [1, x] by blocks, without forming the design: at large
+    # N every (B, N, ·) temporary costs its first touch, and this needs one, w x.
+    weighted = inputs * weights[..., None]  # (B, N, n)
+    total = weights.sum(dim=-1)[:, None, None]  # Σ w, (B, 1, 1)
+    first = weighted.sum(dim=1)[:, None, :]  # Σ w xᵀ, (B, 1, n)
+    gram = torch.cat(
+        [torch.cat([total, first], dim=-1), torch.cat([first.mT, weighted.mT @ inputs], dim=-1)],
+        dim=-2,
+    )  # (B, n+1, n+1)
+    rhs = torch.cat([weights[:, None, :] @ targets, weighted.mT @ targets], dim=-2)  # (B, n+1, m)
     moment = torch.diagonal(gram, dim1=-2, dim2=-1)[:, 1:].mean(dim=-1).clamp_min(1e-12)
-    penalty = torch.ones(design.shape[-1], dtype=design.dtype, device=design.device)
+    size = inputs.shape[-1] + 1
+    penalty = torch.ones(size, dtype=inputs.dtype, device=inputs.device)
     penalty[0] = 0.0
     gram = gram + (ridge * moment)[:, None, None] * torch.diag_embed(penalty).expand_as(gram)
     # A tiny absolute jitter keeps degenerate (e.g. all-equal) inputs solvable.
-    gram = gram + 1e-12 * torch.eye(design.shape[-1], dtype=design.dtype, device=design.device)
-    coef = torch.linalg.solve(gram, weighted.transpose(-1, -2) @ targets).transpose(-1, -2)
-    residual = targets - design @ coef.transpose(-1, -2)
+    gram = gram + 1e-12 * torch.eye(size, dtype=inputs.dtype, device=inputs.device)
+    coef = torch.linalg.solve(gram, rhs).transpose(-1, -2)
+    residual = (targets - coef[:, None, :, 0]).baddbmm_(inputs, coef[..., 1:].mT, alpha=-1.0)
     return coef, weighted_scatter(residual, weights)
 
 

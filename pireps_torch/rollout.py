@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from pireps_torch.dynamics.base import clip_torque
-from pireps_torch.gaussian import log_density
+from pireps_torch.gaussian import log_density, standard_normal
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
 
@@ -82,8 +82,13 @@ def rollout(
     x = task.initial_state(num_samples, generator)
     states = x.new_empty((horizon + 1,) + x.shape)
     commands = x.new_empty((horizon, num_samples, task.action_dim))
+    controls = torch.empty_like(commands)
+    # The standard normals of all steps' control noise are drawn first (so the stream does
+    # not depend on the policy); each step scales its own slice by L in place. Nothing of
+    # size (T, N, ·) is allocated beyond the outputs: at large N their first touch costs
+    # more than the arithmetic.
     if control_noise:
-        noise = torch.randn(commands.shape, generator=generator, dtype=x.dtype, device=x.device) @ noise_tril.T
+        noise = standard_normal(commands.shape, generator=generator, dtype=x.dtype, device=x.device)
     else:
         noise = torch.zeros_like(commands)
     states[0] = x
@@ -91,7 +96,10 @@ def rollout(
     for t in range(horizon):
         u = policy.mean(t, x) if deterministic else policy.sample(t, x, generator)
         commands[t] = u
-        applied = u + noise[t]
+        if control_noise:
+            noise[t] = noise[t] @ noise_tril.T
+        torch.add(commands[t], noise[t], out=controls[t])
+        applied = controls[t]
         if task.clip_command:  # the toolbox: saturate the command, then add the noise
             applied = clip_torque(u, limit) + noise[t]
         x = dynamics.step(t, x, applied)
@@ -106,10 +114,10 @@ def rollout(
                 f"rollout produced NaN/Inf states first at step {first} of {horizon} "
                 f"({int((~torch.isfinite(states[first])).any(-1).sum())} of {num_samples} samples)"
             )
-    controls = commands + noise
     log_uc = log_density(controls, noise_tril)
     if deterministic:  # π̃ = N(μ, Σ_ε): the total control minus the mean is the noise
         log_pi = log_density(noise, noise_tril)
     else:
         log_pi = policy.log_prob(states[:-1], controls, task.noise_cov)
-    return Trajectories(states, commands, noise, controls, task.reward(states), log_pi - log_uc)
+    log_ratio = torch.sub(log_pi, log_uc, out=log_uc)  # in place: log_uc is this function's own
+    return Trajectories(states, commands, noise, controls, task.reward(states), log_ratio)

@@ -15,7 +15,7 @@ from pireps_torch.algorithms.features import state_features
 from pireps_torch.dynamics import NLinkPendulum
 from pireps_torch.dynamics import fused, nlink
 from pireps_torch.policies import LinearGaussianPolicy
-from pireps_torch.gaussian import log_density
+from pireps_torch.gaussian import log_density, standard_normal
 from pireps_torch.rollout import RolloutDiverged, rollout
 from pireps_torch.tasks import SwingUpTask
 
@@ -161,6 +161,49 @@ def test_log_density_equals_the_multivariate_normal(m, batched):
     loc = torch.zeros(m, dtype=torch.float64)
     mvn = torch.distributions.MultivariateNormal(loc, cov[:, None] if batched else cov)
     torch.testing.assert_close(got, mvn.log_prob(residual), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("m", [1, 2, 5])
+def test_log_density_gradients_equal_the_multivariate_normal(m):
+    """The in-place steps on the Mahalanobis temporaries leave autograd intact (MLP fits)."""
+    g = torch.Generator().manual_seed(10 + m)
+    factor = torch.randn(m, m, generator=g, dtype=torch.float64)
+    tril = torch.linalg.cholesky(factor @ factor.T + 0.5 * torch.eye(m, dtype=torch.float64))
+    residual = torch.randn(4, 6, m, generator=g, dtype=torch.float64)
+    grads = []
+    for fn in (
+        lambda r, L: log_density(r, L),
+        lambda r, L: torch.distributions.MultivariateNormal(torch.zeros(m, dtype=r.dtype), scale_tril=L).log_prob(r),
+    ):
+        r, L = residual.clone().requires_grad_(), tril.clone().requires_grad_()
+        fn(r, L).sum().backward()
+        grads.append((r.grad, L.grad.tril()))
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(70, 800, 2), (4099,), (4096,), (3, 5000), (13,), (2, 7)])
+def test_standard_normal_is_torch_randn_to_an_ulp(shape):
+    """The fast float64 path draws torch.randn's uniforms and transform; small sizes are randn."""
+    ours, theirs = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    got = standard_normal(shape, generator=ours)
+    want = torch.randn(shape, generator=theirs, dtype=torch.float64)
+    assert got.shape == want.shape and got.dtype == torch.float64
+    torch.testing.assert_close(got, want, rtol=4 * torch.finfo(torch.float64).eps, atol=1e-300)
+    if math.prod(shape) < 4096:
+        assert torch.equal(got, want)
+    assert torch.equal(torch.rand(5, generator=ours), torch.rand(5, generator=theirs))  # same state
+    single = standard_normal(shape, generator=torch.Generator().manual_seed(7), dtype=torch.float32)
+    assert torch.equal(single, torch.randn(shape, generator=torch.Generator().manual_seed(7)))
+
+
+def test_standard_normal_moments():
+    values = standard_normal((1_000_000,), generator=torch.Generator().manual_seed(0))
+    assert bool(torch.isfinite(values).all())
+    # Mean, variance, skewness and excess kurtosis of N(0, 1), within 5 standard errors.
+    moments = [values.mean(), values.var() - 1, (values**3).mean(), (values**4).mean() - 3]
+    errors = [1, math.sqrt(2), math.sqrt(15), math.sqrt(96)]
+    for moment, error in zip(moments, errors):
+        assert abs(float(moment)) < 5 * error / 1000
 
 
 def test_a_diverging_rollout_names_its_first_bad_step():

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import torch
 
 from pireps_torch.dynamics.learned import ModelDynamics
+from pireps_torch.gaussian import standard_normal
 
 # The names of the batched weights, in forward order: (E, d_in, h), (E, 1, h), …
 WEIGHT_NAMES = ("w1", "b1", "w2", "b2", "w3", "b3")
@@ -269,6 +270,6 @@ class EnsembleDynamics(ModelDynamics):
         shape = x.shape
         x_next = self.ensemble.predict_assigned(x.reshape(-1, shape[-1]), u.reshape(-1, u.shape[-1])).reshape(shape)
         if self.noise_scale > 0:
-            noise = torch.randn(shape, generator=generator, dtype=x.dtype, device=x.device)
+            noise = standard_normal(shape, generator=generator, dtype=x.dtype, device=x.device)
             x_next = x_next + self.noise_scale * self.ensemble.residual_std * noise
         return x_next

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import torch
 
+from pireps_torch.gaussian import standard_normal
+
 
 def _constant_or_per_step(
     name: str,
@@ -196,7 +198,7 @@ class LinearGaussianDynamics:
         if offset is not None:
             x_next = x_next + offset
         if factor is not None:
-            noise = torch.randn(
+            noise = standard_normal(
                 x_next.shape, generator=generator, dtype=self.dtype, device=self.device
             )
             x_next = x_next + noise @ factor.T

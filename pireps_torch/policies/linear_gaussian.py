@@ -5,7 +5,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares, weighted_scatter
+from pireps_torch.gaussian import (
+    log_density,
+    project_psd,
+    standard_normal,
+    weighted_least_squares,
+    weighted_scatter,
+)
 from pireps_torch.validation import check_positive, check_positive_int, resolve_dtype
 
 
@@ -70,7 +76,7 @@ class LinearGaussianPolicy(nn.Module):
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         """u ~ N(k_t + K_t x, Σ_t), shape (..., m)."""
-        xi = torch.randn(
+        xi = standard_normal(
             x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
         )
         return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T
@@ -90,7 +96,7 @@ class LinearGaussianPolicy(nn.Module):
         shape = x.shape
         flat_x, flat_u = x.reshape(shape[0], -1, shape[-1]), u_total.reshape(shape[0], -1, self.action_dim)
         # ũ − (k_t + K_t x) in one batched multiply-add over t
-        residual = torch.baddbmm(flat_u - self.offset[:, None, :], flat_x, self.gain.mT, alpha=-1.0)
+        residual = (flat_u - self.offset[:, None, :]).baddbmm_(flat_x, self.gain.mT, alpha=-1.0)
         return log_density(residual.reshape(u_total.shape), scale_tril)
 
     @property

@@ -24,7 +24,13 @@ import math
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd, weighted_least_squares, weighted_scatter
+from pireps_torch.gaussian import (
+    log_density,
+    project_psd,
+    standard_normal,
+    weighted_least_squares,
+    weighted_scatter,
+)
 from pireps_torch.policies.base import fit_generator
 from pireps_torch.validation import (
     check_choice,
@@ -158,7 +164,7 @@ class MixturePolicy(nn.Module):
         gates = self._log_gates(flat, steps)[0].exp().T  # (M, K)
         k = torch.multinomial(gates, 1, generator=generator)[:, 0]  # (M,)
         index = torch.arange(k.shape[0], device=x.device)
-        xi = torch.randn(k.shape + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device)
+        xi = standard_normal(k.shape + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device)
         tril = torch.linalg.cholesky(self.cov[t])[k]  # (M, m, m)
         u = experts[k, index] + (tril @ xi[..., None])[..., 0]
         return u.reshape(x.shape[:-1] + (self.action_dim,))

@@ -17,7 +17,7 @@ import math
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd, weighted_scatter
+from pireps_torch.gaussian import log_density, project_psd, standard_normal, weighted_scatter
 from pireps_torch.policies.base import fit_generator
 from pireps_torch.validation import (
     check_choice,
@@ -170,7 +170,7 @@ class MLPPolicy(nn.Module):
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         """u ~ N(μ_θ(x, t), Σ_t), shape (..., m)."""
-        xi = torch.randn(
+        xi = standard_normal(
             x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
         )
         return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T

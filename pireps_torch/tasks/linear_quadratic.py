@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import LinearGaussianDynamics
+from pireps_torch.gaussian import standard_normal
 from pireps_torch.tasks.base import control_noise_cov, resolve_dtype
 from pireps_torch.validation import check_non_negative, check_positive, check_positive_int
 
@@ -81,7 +82,7 @@ class LinearQuadraticTask:
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """x_0 ~ N(initial_mean, diag(initial_std²)), shape (N, n)."""
-        xi = torch.randn(num_samples, self.state_dim, generator=generator, **self._kw)
+        xi = standard_normal((num_samples, self.state_dim), generator=generator, **self._kw)
         return self.initial_mean + xi * self.initial_std
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:

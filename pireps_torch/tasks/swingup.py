@@ -139,12 +139,14 @@ class SwingUpTask:
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:
         """−(w_q qᵀq + w_q̇ q̇ᵀq̇) on the last ``reward_steps`` states, (T+1, N, n) → (T+1, N)."""
-        n = self.num_links
-        cost = self.angle_weight * (states[..., :n] ** 2).sum(-1)
+        n, rewarded = self.num_links, states[-self.reward_steps :]
+        # Only the rewarded steps are computed: the others are zeros, so no temporary spans T.
+        cost = self.angle_weight * rewarded[..., :n].square().sum(-1)
         if self.velocity_weight:
-            cost = cost + self.velocity_weight * (states[..., n:] ** 2).sum(-1)
-        rewarded = torch.arange(states.shape[0], device=states.device) >= states.shape[0] - self.reward_steps
-        return torch.where(rewarded[:, None], -cost, torch.zeros_like(cost))
+            cost = cost.add_(rewarded[..., n:].square().sum(-1), alpha=self.velocity_weight)
+        reward = states.new_zeros(states.shape[:-1])
+        reward[-self.reward_steps :] = cost.neg_()
+        return reward
 
     def balance_rms(self, states: torch.Tensor) -> torch.Tensor:
         """RMS of all joint angles over the rewarded states, (T+1, N, n) → (N,)."""
