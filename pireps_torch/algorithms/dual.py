@@ -146,7 +146,11 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
     centred = features - features.mean(dim=-2, keepdim=True)
     cov = centred.transpose(-1, -2) @ centred / n  # (B, d, d)
     feature_std = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
-    phi = _whiten(centred, cov, feature_std)
+    # The design rows [φ, Ā, 1] are filled in place: φ straight from the whitening product
+    # (at N = 1e5 a separate φ and a concatenation cost 0.8 GB and a pass more).
+    k = centred.shape[-1]
+    design = centred.new_empty(batch, n, k + 2)
+    phi = _whiten(centred, cov, feature_std, out=design[..., :k])
 
     # With centred features (φ̂ = 0) the dual for A and for A − cᵀφ have the same weights
     # (θ shifts by c). Taking out the least-squares fit of A on φ first leaves the part
@@ -163,9 +167,8 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
     noise_floor = 32 * torch.finfo(torch.float64).eps * math.sqrt(phi.shape[-1] + 1) * spread
     degenerate = ~(scale > torch.clamp(noise_floor, min=1e-300))
     scale = torch.where(degenerate, torch.ones_like(scale), scale)
-    abar = torch.where(degenerate[:, None], 0.0, (residual - top) / scale[:, None])
-    k = phi.shape[-1]
-    design = torch.cat([phi, abar[..., None], torch.ones_like(abar)[..., None]], dim=-1)
+    design[..., k] = torch.where(degenerate[:, None], 0.0, (residual - top) / scale[:, None])
+    design[..., k + 1] = 1.0
     return _Problem(design[..., k], scale, design[..., :k], centred, feature_std, kl_bound, design)
 
 
@@ -185,16 +188,19 @@ def _all_finite(x: torch.Tensor) -> torch.Tensor:
     return finite
 
 
-def _whiten(centred: torch.Tensor, cov: torch.Tensor, feature_std: torch.Tensor) -> torch.Tensor:
-    """φ W with W = V diag(λ^-1/2) on the directions with variance, zero elsewhere (B, N, d)."""
+def _whiten(
+    centred: torch.Tensor, cov: torch.Tensor, feature_std: torch.Tensor, *, out: torch.Tensor
+) -> torch.Tensor:
+    """φ W with W = V diag(λ^-1/2) on the directions with variance, zero elsewhere, written
+    into ``out`` (B, N, d), which is returned."""
     if centred.shape[-1] == 0:
-        return centred
+        return out
     unit = torch.where(feature_std > 0, feature_std, torch.ones_like(feature_std))
     corr = cov / (unit[:, :, None] * unit[:, None, :])
     evals, evecs = torch.linalg.eigh(corr)
     keep = evals > 1e-10 * evals.amax(dim=-1, keepdim=True).clamp_min(1e-300)
     inv_sqrt = torch.where(keep, evals.clamp_min(1e-300).rsqrt(), torch.zeros_like(evals))
-    return centred @ (evecs * inv_sqrt[:, None, :] / unit[:, :, None])
+    return torch.matmul(centred, evecs * inv_sqrt[:, None, :] / unit[:, :, None], out=out)
 
 
 def _logits(p: _Problem, theta: torch.Tensor, beta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -513,26 +519,28 @@ def _solve_grouped(
 ):
     """Newton on the problems in groups of about _GROUP_ELEMENTS values (all 70 steps at
     once at N = 800): an iteration's (problems × N) temporaries stay in cache at large N.
-    From _SUBSAMPLE_FROM samples on, each group starts from its solution on a subset
-    (`_Problem.samples`); a problem the warm start leaves unconverged is solved again cold.
+    From _SUBSAMPLE_FROM samples on, every problem is first solved on a subset
+    (`_Problem.samples`; all problems together, in groups of the subset's size, so the
+    small solves are not run two problems at a time), and each full-size group starts
+    there; a problem the warm start leaves unconverged is solved again cold.
     """
     batch, num = p.abar.shape
+    warm = theta0 is None and num >= _SUBSAMPLE_FROM
+    start = beta0
+    if warm:  # every problem on its subset first, all in groups of the subset's size
+        subset = torch.arange(0, num, num // _SUBSAMPLE, device=p.abar.device)
+        theta0, start, _ = _solve_grouped(p.samples(subset), beta0, max_iterations, tolerance)
     size = max(1, _GROUP_ELEMENTS // num)
     thetas, betas, counts = [], [], []
     for i in range(0, batch, size):
-        group, beta_g = p.select(slice(i, i + size)), beta0[i : i + size]
+        group = p.select(slice(i, i + size))
         theta_g = None if theta0 is None else theta0[i : i + size]
-        if theta0 is None and num >= _SUBSAMPLE_FROM:
-            subset = torch.arange(0, num, num // _SUBSAMPLE, device=p.abar.device)
-            theta_g, beta_g, _ = _solve_grouped(group.samples(subset), beta_g, max_iterations, tolerance)
-            theta, beta, count, ok = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
-            if not ok.all():  # rare: solve those again from the cold start
-                redo = (~ok).nonzero().squeeze(-1)
-                t2, b2, c2, _ = _solve_newton(group.select(redo), beta0[i : i + size][redo], max_iterations, tolerance)
-                theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
-                count = count.index_put((redo,), count[redo] + c2)
-        else:
-            theta, beta, count, _ = _solve_newton(group, beta_g, max_iterations, tolerance, theta_g)
+        theta, beta, count, ok = _solve_newton(group, start[i : i + size], max_iterations, tolerance, theta_g)
+        if warm and not ok.all():  # rare: solve those again from the cold start
+            redo = (~ok).nonzero().squeeze(-1)
+            t2, b2, c2, _ = _solve_newton(group.select(redo), beta0[i : i + size][redo], max_iterations, tolerance)
+            theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
+            count = count.index_put((redo,), count[redo] + c2)
         thetas.append(theta), betas.append(beta), counts.append(count)
     return torch.cat(thetas), torch.cat(betas), torch.cat(counts)
 
