@@ -238,3 +238,15 @@ def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypat
     torch.testing.assert_close(warm.weights, cold.weights, rtol=1e-5, atol=1e-12)
     torch.testing.assert_close(warm.eta, cold.eta, rtol=1e-5, atol=0)
     assert warm.iterations.sum() < cold.iterations.sum()
+
+
+def test_overwrite_features_centres_in_place_and_changes_nothing_else():
+    values, x = _problems(batch=4, n=300, dim=3)
+    features = quadratic_features(x)
+    kept = features.clone()
+    plain = solve_dual(values, features, kl_bound=EPS)
+    assert torch.equal(features, kept)  # by default the input is left alone
+    own = solve_dual(values, features, kl_bound=EPS, overwrite_features=True)
+    for name in ("weights", "eta", "kl", "feature_error", "iterations"):
+        assert torch.equal(getattr(own, name), getattr(plain, name)), name
+    torch.testing.assert_close(features, kept - kept.mean(dim=-2, keepdim=True), rtol=0, atol=0)

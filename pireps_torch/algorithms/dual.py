@@ -120,7 +120,9 @@ class _Problem:
         )
 
 
-def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: float) -> _Problem:
+def _prepare(
+    values: torch.Tensor, features: torch.Tensor | None, kl_bound: float, overwrite: bool = False
+) -> _Problem:
     if values.ndim != 2:
         raise ValueError(f"values must have shape (B, N), got {tuple(values.shape)}")
     batch, n = values.shape
@@ -143,7 +145,9 @@ def _prepare(values: torch.Tensor, features: torch.Tensor | None, kl_bound: floa
     if bad.any():
         raise ValueError(f"features contain NaN or Inf in problems {bad.nonzero().flatten().tolist()}")
 
-    centred = features - features.mean(dim=-2, keepdim=True)
+    mean = features.mean(dim=-2, keepdim=True)
+    # In place when the caller gives up its features (the largest input: 0.8 GB at N = 1e5).
+    centred = features.sub_(mean) if overwrite else features - mean
     cov = centred.transpose(-1, -2) @ centred / n  # (B, d, d)
     feature_std = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
     # The design rows [φ, Ā, 1] are filled in place: φ straight from the whitening product
@@ -456,6 +460,7 @@ def solve_dual(
     max_iterations: int = 200,
     tolerance: float = 1e-8,
     check_tolerance: float = 1e-6,
+    overwrite_features: bool = False,
 ) -> DualSolution:
     """Solve B independent PI-REPS duals and return their weights (ALGORITHM.md §2 step 4).
 
@@ -469,13 +474,16 @@ def solve_dual(
         tolerance: the solver's stopping test on both identities (whitened feature units).
         check_tolerance: the identity check after solving; a problem that fails it (or is
             not finite) takes the fallback weights (θ = 0, η from a 1-D search).
+        overwrite_features: let the solver centre ``features`` in place (float64 features
+            are then left centred: their mean over the samples subtracted). Saves a copy
+            of the largest input, 0.8 GB at 70 × 10⁵ × 14; the result is the same.
 
     Returns:
         A `DualSolution` (all float64).
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    p = _prepare(values, features, kl_bound)
+    p = _prepare(values, features, kl_bound, overwrite_features)
     batch = p.abar.shape[0]
     # Start every problem at β = 0: a temperature of one std of the residual values, where
     # the weights are smooth and the Hessian well conditioned. (Warm starts from the last

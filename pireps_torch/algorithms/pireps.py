@@ -139,7 +139,7 @@ class PIREPS:
         solution = solve_dual(
             values, features, kl_bound=self.kl_bound, solver=self.dual_solver,
             max_iterations=self.dual_max_iterations, tolerance=self.dual_tolerance,
-            check_tolerance=self.dual_check_tolerance,
+            check_tolerance=self.dual_check_tolerance, overwrite_features=True,  # our own copy
         )
         weights = solution.weights.expand(trajectories.horizon, -1)
         fallbacks = int(solution.fallback.sum())
