@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -120,9 +120,10 @@ class _Problem:
         )
 
 
-def _prepare(
-    values: torch.Tensor, features: torch.Tensor | None, kl_bound: float, overwrite: bool = False
-) -> _Problem:
+def _validate(
+    values: torch.Tensor, features: torch.Tensor | None, kl_bound: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inputs checked and in float64: values (B, N), features (B, N, d) (d = 0 for None)."""
     if values.ndim != 2:
         raise ValueError(f"values must have shape (B, N), got {tuple(values.shape)}")
     batch, n = values.shape
@@ -144,7 +145,14 @@ def _prepare(
     bad = ~_all_finite(features.flatten(1))
     if bad.any():
         raise ValueError(f"features contain NaN or Inf in problems {bad.nonzero().flatten().tolist()}")
+    return values, features
 
+
+def _prepare(
+    values: torch.Tensor, features: torch.Tensor, kl_bound: float, overwrite: bool = False
+) -> _Problem:
+    """The scale-free problems of checked float64 inputs (`_validate`)."""
+    batch, n = values.shape
     mean = features.mean(dim=-2, keepdim=True)
     # In place when the caller gives up its features (the largest input: 0.8 GB at N = 1e5).
     centred = features.sub_(mean) if overwrite else features - mean
@@ -483,7 +491,37 @@ def solve_dual(
     """
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    p = _prepare(values, features, kl_bound, overwrite_features)
+    values, features = _validate(values, features, kl_bound)
+    batch, n = values.shape
+    # Prepared and solved in blocks of about _GROUP_ELEMENTS values (all 70 steps at once
+    # at N = 800): at large N a block's design rows (~25 MB) stay in cache and their memory
+    # is reused from block to block, where one design for all problems (0.9 GB at 70 × 10⁵)
+    # would be paged in fresh and streamed from DRAM in every pass.
+    size = max(1, _GROUP_ELEMENTS // n)
+    blocks = [
+        _solve_block(
+            values[i : i + size], features[i : i + size], kl_bound, solver, max_iterations,
+            tolerance, check_tolerance, overwrite_features,
+        )
+        for i in range(0, batch, size)
+    ]
+    solution = DualSolution(
+        *(torch.cat([getattr(b, f.name) for b in blocks]) for f in fields(DualSolution))
+    )
+    if solution.fallback.any():
+        log.warning(
+            "dual: %d of %d problems failed the identity check; using the θ = 0 fallback",
+            int(solution.fallback.sum()), batch,
+        )
+    return solution
+
+
+def _solve_block(
+    values: torch.Tensor, features: torch.Tensor, kl_bound: float, solver: str,
+    max_iterations: int, tolerance: float, check_tolerance: float, overwrite: bool,
+) -> DualSolution:
+    """`solve_dual` for one block of problems, from checked inputs, without logging."""
+    p = _prepare(values, features, kl_bound, overwrite)
     batch = p.abar.shape[0]
     # Start every problem at β = 0: a temperature of one std of the residual values, where
     # the weights are smooth and the Hessian well conditioned. (Warm starts from the last
@@ -506,10 +544,6 @@ def solve_dual(
     ok &= torch.where(active, (kl - kl_bound).abs() <= check_tolerance, kl <= kl_bound + check_tolerance)
     fallback = ~ok
     if fallback.any():
-        log.warning(
-            "dual: %d of %d problems failed the identity check; using the θ = 0 fallback",
-            int(fallback.sum()), batch,
-        )
         # The 1-D search runs on the failed problems only: they are rare.
         failed = fallback.nonzero().squeeze(-1)
         theta = torch.where(fallback[:, None], zeros, theta)
@@ -528,9 +562,9 @@ def _solve_grouped(
     """Newton on the problems in groups of about _GROUP_ELEMENTS values (all 70 steps at
     once at N = 800): an iteration's (problems × N) temporaries stay in cache at large N.
     From _SUBSAMPLE_FROM samples on, every problem is first solved on a subset
-    (`_Problem.samples`; all problems together, in groups of the subset's size, so the
-    small solves are not run two problems at a time), and each full-size group starts
-    there; a problem the warm start leaves unconverged is solved again cold.
+    (`_Problem.samples`; all problems of ``p`` together, in groups of the subset's size),
+    and each full-size group starts there; a problem the warm start leaves unconverged is
+    solved again cold. (`solve_dual` passes blocks of one group each at large N.)
     """
     batch, num = p.abar.shape
     warm = theta0 is None and num >= _SUBSAMPLE_FROM
