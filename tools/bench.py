@@ -24,7 +24,9 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
   the number of links (2, 4, 7; N = 800), each point the median of ``--scaling-processes``
   fresh processes (default 3) that all time the same (second) iteration, with the fastest
   process beside it: on a shared machine the spread between processes is larger than the
-  effect being measured.
+  effect being measured. The processes run in rounds, every point once per round, so a
+  drift in the machine's speed does not favour one N; the growth of the time per sample
+  from one N to the next is printed under the table.
 
 mujoco and scipy are needed only for the reference rows (``pip install -e '.[bench]'``);
 without them those rows say so. Timings are medians of ``--repeats`` runs after a warm-up.
@@ -33,6 +35,7 @@ without them those rows say so. Timings are medians of ``--repeats`` runs after 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -416,53 +419,73 @@ def _child(spec: str) -> None:
     print(json.dumps({**phases, "base_mb": base, "peak_mb": peak, "cuda_peak_mb": cuda}))
 
 
-def _point(num: int, links: int, device: str, dtype: str = "float64", fused: bool = False):
-    """The scaling point in ``--scaling-processes`` fresh processes: the median of each
-    phase, the peak memory's maximum, and the fastest process's total as ``best``."""
-    spec = f"{num}:{links}:{device}:{dtype}:{int(fused)}"
-    runs = []
+def _spec(num: int, links: int, device: str, dtype: str = "float64", fused: bool = False) -> str:
+    return f"{num}:{links}:{device}:{dtype}:{int(fused)}"
+
+
+def _points(specs: list[str]) -> dict[str, dict | None]:
+    """Every scaling point in ``--scaling-processes`` fresh processes, taken in rounds (each
+    point once per round), so that the machine's speed drifting over the minutes of the
+    section does not favour one N. Per point: the median of each phase, the peak memory's
+    maximum and the fastest process's total as ``best``; None if a process failed."""
+    runs: dict[str, list[dict] | None] = {spec: [] for spec in specs}
     for _ in range(ARGS.scaling_processes):
-        done = subprocess.run(
-            [sys.executable, __file__, "--child", spec], capture_output=True, text=True
-        )
-        if done.returncode != 0:
-            return None
-        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
-    point = {k: statistics.median(r[k] for r in runs) for k in ("rollout", "dual", "fit", "total")}
-    point["best"] = min(r["total"] for r in runs)
-    worst = max(runs, key=lambda r: r["peak_mb"] - r["base_mb"])  # one run's own base and peak
-    point["base_mb"], point["peak_mb"] = worst["base_mb"], worst["peak_mb"]
-    cuda = [r["cuda_peak_mb"] for r in runs if r["cuda_peak_mb"] is not None]
-    point["cuda_peak_mb"] = max(cuda) if cuda else None
-    return point
+        for spec in specs:
+            if runs[spec] is None:
+                continue
+            done = subprocess.run(
+                [sys.executable, __file__, "--child", spec], capture_output=True, text=True
+            )
+            if done.returncode != 0:
+                runs[spec] = None
+                continue
+            runs[spec].append(json.loads(done.stdout.strip().splitlines()[-1]))
+    points: dict[str, dict | None] = {}
+    for spec, done_runs in runs.items():
+        if not done_runs:
+            points[spec] = None
+            continue
+        phases = ("rollout", "dual", "fit", "total")
+        point = {k: statistics.median(r[k] for r in done_runs) for k in phases}
+        point["best"] = min(r["total"] for r in done_runs)
+        # the peak and base of one process, the one that grew most
+        worst = max(done_runs, key=lambda r: r["peak_mb"] - r["base_mb"])
+        point["base_mb"], point["peak_mb"] = worst["base_mb"], worst["peak_mb"]
+        cuda = [r["cuda_peak_mb"] for r in done_runs if r["cuda_peak_mb"] is not None]
+        point["cuda_peak_mb"] = max(cuda) if cuda else None
+        points[spec] = point
+    return points
 
 
 def bench_scaling(device: str, samples: list[int]) -> None:
     print("## Scaling: one iteration against N (double link) and links (N = 800); each point "
-          f"the median of {ARGS.scaling_processes} fresh processes, each timing its second iteration\n")
-    rows = []
-    for num in samples:
-        r = _point(num, 2, device)
+          f"the median of {ARGS.scaling_processes} fresh processes, each timing its second "
+          "iteration, the points taken in turn\n")
+    cases = [(num, 2) for num in samples] + [(800, links) for links in (4, 7)]
+    points = _points([_spec(num, links, device) for num, links in cases])
+    rows, per_sample = [], []
+    for num, links in cases:
+        r = points[_spec(num, links, device)]
         if r is None:
-            rows.append([f"{num:,}", "2", "failed", "", "", "", "", ""])
+            rows.append([f"{num:,}", str(links), "failed", "", "", "", "", ""])
             continue
         per, best = r["total"] / num * 1e6, r["best"] / num * 1e6
+        if links == 2:
+            per_sample.append((num, per, best))
         mem = f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"
         if r["cuda_peak_mb"] is not None:
             mem += f", GPU {r['cuda_peak_mb']:.0f}"
-        rows.append([f"{num:,}", "2", f"{r['total']:.3f}", f"{r['rollout']:.3f}",
+        rows.append([f"{num:,}", str(links), f"{r['total']:.3f}", f"{r['rollout']:.3f}",
                      f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{per:.1f} ({best:.1f})", mem])
-    for links in (4, 7):
-        r = _point(800, links, device)
-        if r is None:
-            rows.append(["800", str(links), "failed", "", "", "", "", ""])
-            continue
-        rows.append(["800", str(links), f"{r['total']:.3f}", f"{r['rollout']:.3f}",
-                     f"{r['dual']:.3f}", f"{r['fit']:.4f}",
-                     f"{r['total'] / 800 * 1e6:.1f} ({r['best'] / 800 * 1e6:.1f})",
-                     f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"])
     _table(["N", "links", "iteration s", "rollout", "dual", "fit", "µs per sample (best process)",
             "peak RSS MB (over the process's start)"], rows)
+    growth = [
+        f"{a:,} → {b:,}: {pb / pa:.2f}× (best {bb / ba:.2f}×)"
+        for (a, pa, ba), (b, pb, bb) in itertools.pairwise(per_sample)
+    ]
+    if growth:
+        print("Time per sample, from one N to the next (above 1× is superlinear): "
+              + "; ".join(growth) + "\n")
 
 
 # ----------------------------------------------------------------------------- main
