@@ -250,3 +250,23 @@ def test_overwrite_features_centres_in_place_and_changes_nothing_else():
     for name in ("weights", "eta", "kl", "feature_error", "iterations"):
         assert torch.equal(getattr(own, name), getattr(plain, name)), name
     torch.testing.assert_close(features, kept - kept.mean(dim=-2, keepdim=True), rtol=0, atol=0)
+
+
+def test_blocks_of_problems_give_the_one_block_solution(monkeypatch, caplog):
+    """solve_dual prepares and solves ~_GROUP_ELEMENTS values at a time; the blocks are
+    independent problems, so splitting them changes nothing, and a failure is reported
+    once for the whole batch."""
+    values, x = _problems(batch=5)
+    features = state_features(x)
+    whole = solve_dual(values, features, kl_bound=EPS)
+    monkeypatch.setattr(dual_module, "_GROUP_ELEMENTS", 2 * values.shape[1])  # blocks 2, 2, 1
+    split = solve_dual(values, features, kl_bound=EPS)
+    for name in ("weights", "eta", "kl", "feature_error", "log_temperature"):
+        torch.testing.assert_close(getattr(split, name), getattr(whole, name), rtol=1e-12, atol=1e-15)
+    assert torch.equal(split.iterations, whole.iterations)
+    with caplog.at_level("WARNING", logger=dual_module.__name__):
+        failed = solve_dual(values, features, kl_bound=EPS, max_iterations=1)
+    assert failed.fallback.all()
+    assert [r.getMessage() for r in caplog.records] == [
+        "dual: 5 of 5 problems failed the identity check; using the θ = 0 fallback"
+    ]
