@@ -224,8 +224,8 @@ def test_dual_value_matches_the_paper_form_at_the_optimum():
 def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypatch):
     # From _SUBSAMPLE_FROM samples on, Newton starts from each problem's solution on a
     # strided subset; the result must be the same optimum as the cold start, in fewer
-    # full-size iterations. Eight problems make two full-size groups of six and two (the
-    # subset solves run all eight together), so the warm starts must follow their groups.
+    # full-size iterations. Eight problems make two blocks of six and two, each warm-started
+    # from its own subset solve.
     assert dual_module._GROUP_ELEMENTS // 40_000 == 6
     values, x = _problems(batch=8, n=40_000, dim=3)
     features = quadratic_features(x)

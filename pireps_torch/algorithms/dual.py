@@ -534,7 +534,7 @@ def _solve_block(
         beta = _solve_temperature(p)
         theta, iterations = zeros, torch.zeros(batch, dtype=torch.long, device=zeros.device)
     elif solver == "newton":
-        theta, beta, iterations = _solve_grouped(p, beta0, max_iterations, tolerance)
+        theta, beta, iterations = _solve_warm_started(p, beta0, max_iterations, tolerance)
     else:
         theta, beta, iterations = _solve_lbfgs(p, beta0, max_iterations, tolerance)
 
@@ -555,36 +555,27 @@ def _solve_block(
     return DualSolution(weights, eta, kl, feature_error, iterations, fallback, active, beta)
 
 
-def _solve_grouped(
-    p: _Problem, beta0: torch.Tensor, max_iterations: int, tolerance: float,
-    theta0: torch.Tensor | None = None,
-):
-    """Newton on the problems in groups of about _GROUP_ELEMENTS values (all 70 steps at
-    once at N = 800): an iteration's (problems × N) temporaries stay in cache at large N.
-    From _SUBSAMPLE_FROM samples on, every problem is first solved on a subset
-    (`_Problem.samples`; all problems of ``p`` together, in groups of the subset's size),
-    and each full-size group starts there; a problem the warm start leaves unconverged is
-    solved again cold. (`solve_dual` passes blocks of one group each at large N.)
+def _solve_warm_started(p: _Problem, beta0: torch.Tensor, max_iterations: int, tolerance: float):
+    """Newton on one block of problems (`solve_dual` passes about _GROUP_ELEMENTS values at
+    a time, so an iteration's (problems × N) temporaries stay in cache at large N).
+
+    From _SUBSAMPLE_FROM samples on, every problem is first solved on an evenly strided
+    subset (`_Problem.samples`) and the full solve starts there; a problem the warm start
+    leaves unconverged is solved again cold.
     """
-    batch, num = p.abar.shape
-    warm = theta0 is None and num >= _SUBSAMPLE_FROM
-    start = beta0
-    if warm:  # every problem on its subset first, all in groups of the subset's size
-        subset = torch.arange(0, num, num // _SUBSAMPLE, device=p.abar.device)
-        theta0, start, _ = _solve_grouped(p.samples(subset), beta0, max_iterations, tolerance)
-    size = max(1, _GROUP_ELEMENTS // num)
-    thetas, betas, counts = [], [], []
-    for i in range(0, batch, size):
-        group = p.select(slice(i, i + size))
-        theta_g = None if theta0 is None else theta0[i : i + size]
-        theta, beta, count, ok = _solve_newton(group, start[i : i + size], max_iterations, tolerance, theta_g)
-        if warm and not ok.all():  # rare: solve those again from the cold start
-            redo = (~ok).nonzero().squeeze(-1)
-            t2, b2, c2, _ = _solve_newton(group.select(redo), beta0[i : i + size][redo], max_iterations, tolerance)
-            theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
-            count = count.index_put((redo,), count[redo] + c2)
-        thetas.append(theta), betas.append(beta), counts.append(count)
-    return torch.cat(thetas), torch.cat(betas), torch.cat(counts)
+    num = p.abar.shape[1]
+    if num < _SUBSAMPLE_FROM:
+        theta, beta, count, _ = _solve_newton(p, beta0, max_iterations, tolerance)
+        return theta, beta, count
+    subset = torch.arange(0, num, num // _SUBSAMPLE, device=p.abar.device)
+    theta0, start, _, _ = _solve_newton(p.samples(subset), beta0, max_iterations, tolerance)
+    theta, beta, count, ok = _solve_newton(p, start, max_iterations, tolerance, theta0)
+    if not ok.all():  # rare: solve those again from the cold start
+        redo = (~ok).nonzero().squeeze(-1)
+        t2, b2, c2, _ = _solve_newton(p.select(redo), beta0[redo], max_iterations, tolerance)
+        theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
+        count = count.index_put((redo,), count[redo] + c2)
+    return theta, beta, count
 
 
 def _check(p: _Problem, theta: torch.Tensor, beta: torch.Tensor):
