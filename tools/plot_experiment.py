@@ -128,7 +128,11 @@ def load_sweep(sweep_dir: Path) -> list[Run]:
             series = read_metrics_json(metrics)
         else:
             continue
-        status = json.loads(metrics.read_text()).get("status", "unknown") if metrics.is_file() else "running"
+        status = (
+            json.loads(metrics.read_text()).get("status", "unknown")
+            if metrics.is_file()
+            else "running"
+        )
         runs.append(Run(job, read_overrides(job), series, status))
     if not runs:
         raise FileNotFoundError(f"{sweep_dir} holds no job folders with tb/ or metrics.json")
@@ -174,9 +178,15 @@ def _sort_key(key):
 def mean_and_se(runs: list[Run], tag: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Iterations every run has ``tag`` at, the mean across runs and the standard error."""
     steps = sorted(set.intersection(*(set(r.series.get(tag, {})) for r in runs)))
-    values = np.array([[r.series[tag][s] for s in steps] for r in runs], dtype=float)  # (seeds, steps)
+    values = np.array(
+        [[r.series[tag][s] for s in steps] for r in runs], dtype=float
+    )  # (seeds, steps)
     mean = values.mean(axis=0) if steps else np.array([])
-    se = values.std(axis=0, ddof=1) / math.sqrt(len(runs)) if len(runs) > 1 and steps else np.zeros_like(mean)
+    se = (
+        values.std(axis=0, ddof=1) / math.sqrt(len(runs))
+        if len(runs) > 1 and steps
+        else np.zeros_like(mean)
+    )
     return np.array(steps), mean, se
 
 
@@ -196,14 +206,26 @@ def summarize(groups) -> list[dict]:
     """Per curve: seeds, final eval figures (mean, s.e.), iterations to success per seed."""
     rows = []
     for key, runs in groups.items():
-        row: dict = {"curve": curve_label(key), "seeds": len(runs),
-                     "not_completed": [f"{r.path.name}: {r.status}" for r in runs if r.status != "completed"]}
+        row: dict = {
+            "curve": curve_label(key),
+            "seeds": len(runs),
+            "not_completed": [
+                f"{r.path.name}: {r.status}" for r in runs if r.status != "completed"
+            ],
+        }
         for tag in DEFAULT_METRICS:
             finals = [r.series[tag][max(r.series[tag])] for r in runs if r.series.get(tag)]
             if finals:
-                se = float(np.std(finals, ddof=1) / math.sqrt(len(finals))) if len(finals) > 1 else 0.0
+                se = (
+                    float(np.std(finals, ddof=1) / math.sqrt(len(finals)))
+                    if len(finals) > 1
+                    else 0.0
+                )
                 row[tag] = (float(np.mean(finals)), se)
-        row["iterations"] = max((max(r.series[DEFAULT_METRICS[0]]) for r in runs if r.series.get(DEFAULT_METRICS[0])), default=None)
+        row["iterations"] = max(
+            (max(r.series[DEFAULT_METRICS[0]]) for r in runs if r.series.get(DEFAULT_METRICS[0])),
+            default=None,
+        )
         row["samples"] = max(runs[0].series.get("train/samples", {0: 0.0}).values())
         row["iterations_to_success"] = [iterations_to_success(r) for r in runs]
         rows.append(row)
@@ -218,10 +240,15 @@ def summary_table(rows: list[dict]) -> str:
     for row in rows:
         ret, bal, suc = (row.get(t, (float("nan"), float("nan"))) for t in DEFAULT_METRICS)
         reached = [i for i in row["iterations_to_success"] if i is not None]
-        seeds = f"{row['seeds']} ({len(row['not_completed'])} not completed)" if row["not_completed"] else row["seeds"]
+        seeds = (
+            f"{row['seeds']} ({len(row['not_completed'])} not completed)"
+            if row["not_completed"]
+            else row["seeds"]
+        )
         its = (
             f"{int(np.median(reached))} (median; {len(reached)}/{row['seeds']} seeds)"
-            if reached else f"not reached (0/{row['seeds']})"
+            if reached
+            else f"not reached (0/{row['seeds']})"
         )
         lines.append(
             f"| {row['curve']} | {seeds} | {row['iterations']} | {ret[0]:,.0f} ± {ret[1]:,.0f} | {bal[0]:.3f} ± {bal[1]:.3f} "
@@ -231,8 +258,14 @@ def summary_table(rows: list[dict]) -> str:
 
 
 def plot(
-    groups, metrics: list[str], axes_x: list[str], title: str, dpi: int = 110, *,
-    log_x: bool = False, samples_label: str = "samples",
+    groups,
+    metrics: list[str],
+    axes_x: list[str],
+    title: str,
+    dpi: int = 110,
+    *,
+    log_x: bool = False,
+    samples_label: str = "samples",
 ) -> Figure:
     fig = Figure(figsize=(4.2 * len(metrics), 3.3 * len(axes_x)), dpi=dpi)
     FigureCanvasAgg(fig)
@@ -264,18 +297,32 @@ def plot(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("sweep_dir", type=Path, nargs="+", help="one or more sweeps, drawn together")
-    parser.add_argument("--x", choices=("iteration", "samples", "both", "auto"), default="auto",
-                        help="x axis; auto: both where the sweep varies N, else iterations")
+    parser.add_argument(
+        "sweep_dir", type=Path, nargs="+", help="one or more sweeps, drawn together"
+    )
+    parser.add_argument(
+        "--x",
+        choices=("iteration", "samples", "both", "auto"),
+        default="auto",
+        help="x axis; auto: both where the sweep varies N, else iterations",
+    )
     parser.add_argument("--metrics", default=",".join(DEFAULT_METRICS), help="comma-separated tags")
     parser.add_argument("--out", type=Path, help="output prefix (default SWEEP_DIR/plot)")
     parser.add_argument("--title", help="default: the sweep's folder names")
     parser.add_argument("--dpi", type=int, default=110, help="of the PNG")
     parser.add_argument("--log-x", action="store_true", help="logarithmic x axes")
-    parser.add_argument("--where", action="append", default=[], metavar="KEY=VALUE",
-                        help="keep only the jobs whose override KEY is VALUE (jobs without KEY stay)")
-    parser.add_argument("--samples-label", default="samples",
-                        help='label of the samples axis, e.g. "real episodes" (model-based runs count those)')
+    parser.add_argument(
+        "--where",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="keep only the jobs whose override KEY is VALUE (jobs without KEY stay)",
+    )
+    parser.add_argument(
+        "--samples-label",
+        default="samples",
+        help='label of the samples axis, e.g. "real episodes" (model-based runs count those)',
+    )
     args = parser.parse_args(argv)
 
     runs = [run for sweep in args.sweep_dir for run in load_sweep(sweep)]
@@ -287,12 +334,23 @@ def main(argv: list[str] | None = None) -> int:
     if not runs:
         parser.error(f"no job is left after --where {args.where}")
     groups = group_runs(runs)
-    varies_n = any(name in ("algorithm.num_samples", "+experiment/curve") for key in groups for name, _ in key)
-    axes_x = {"auto": ["iteration", "samples"] if varies_n else ["iteration"],
-              "both": ["iteration", "samples"]}.get(args.x, [args.x])
+    varies_n = any(
+        name in ("algorithm.num_samples", "+experiment/curve") for key in groups for name, _ in key
+    )
+    axes_x = {
+        "auto": ["iteration", "samples"] if varies_n else ["iteration"],
+        "both": ["iteration", "samples"],
+    }.get(args.x, [args.x])
     title = args.title or " + ".join("/".join(d.resolve().parts[-2:]) for d in args.sweep_dir)
-    fig = plot(groups, args.metrics.split(","), axes_x, title, dpi=args.dpi,
-               log_x=args.log_x, samples_label=args.samples_label)
+    fig = plot(
+        groups,
+        args.metrics.split(","),
+        axes_x,
+        title,
+        dpi=args.dpi,
+        log_x=args.log_x,
+        samples_label=args.samples_label,
+    )
     out = args.out or args.sweep_dir[0] / "plot"
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out.with_suffix(".png"))

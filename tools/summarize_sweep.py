@@ -35,7 +35,9 @@ def find_jobs(root: Path) -> list[Path]:
     marks = {p.parent for p in root.rglob("metrics.json")}
     marks |= {p.parent.parent for p in root.rglob(".hydra/config.yaml")}
     jobs = [p for p in marks if "tb" not in p.relative_to(root).parts]
-    return sorted(jobs, key=lambda p: [int(s) if s.isdigit() else s for s in p.relative_to(root).parts])
+    return sorted(
+        jobs, key=lambda p: [int(s) if s.isdigit() else s for s in p.relative_to(root).parts]
+    )
 
 
 def read_job(job: Path) -> dict[str, Any]:
@@ -46,7 +48,9 @@ def read_job(job: Path) -> dict[str, Any]:
         row["config"] = flatten_config(_load_yaml_config(hydra_config))
     path = job / "metrics.json"
     if not path.exists():
-        row.update(status="no metrics", error="no metrics.json: killed before it started, or never ran")
+        row.update(
+            status="no metrics", error="no metrics.json: killed before it started, or never ran"
+        )
         return row
     try:
         metrics = json.loads(path.read_text())
@@ -123,10 +127,17 @@ def tabulate(
         job = row["job"].relative_to(root).as_posix() if row["job"] != root else "."
         figures = [_format(row["final"].get(k)) for k in metrics]
         error = row["error"].splitlines()[0] if row["error"] else ""
-        cells.append([
-            job, *(_format(row["config"].get(k, "")) for k in axes), row["status"],
-            row.get("progress", ""), *figures, _format(row.get("wall_s")), error,
-        ])
+        cells.append(
+            [
+                job,
+                *(_format(row["config"].get(k, "")) for k in axes),
+                row["status"],
+                row.get("progress", ""),
+                *figures,
+                _format(row.get("wall_s")),
+                error,
+            ]
+        )
     return header, cells
 
 
@@ -148,7 +159,9 @@ def render(header: list[str], cells: list[list[str]], fmt: str) -> str:
         writer.writerows(cells)
         return out.getvalue()
     cells = [[_shorten(c) for c in row] for row in cells]
-    widths = [max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(header)]
+    widths = [
+        max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(header)
+    ]
     lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(header, widths)) + " |"]
     lines.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
     lines += ["| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |" for row in cells]
