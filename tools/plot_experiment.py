@@ -1,18 +1,24 @@
 """Draw one figure panel of the paper from a sweep: mean ± standard error across seeds.
 
     python tools/plot_experiment.py SWEEP_DIR [SWEEP_DIR ...] [--x iteration|samples|both]
-        [--out PREFIX] [--metrics eval/return,eval/balance_error,...] [--log-x]
+        [--out PREFIX] [--metrics eval/return,eval/success_rate,...] [--log-x]
         [--samples-label "real episodes"] [--where KEY=VALUE ...]
 
 SWEEP_DIR is a Hydra multirun directory (``multirun/<figure>/<date_time>``, one folder per
 job). Each job's scalars are read from its TensorBoard events (``tb/``), or from its
 ``metrics.json`` where there are none; its swept values from ``.hydra/overrides.yaml``. Jobs
 that differ only in ``seed`` form one curve. Writes ``PREFIX.png``, ``PREFIX.pdf`` and
-``PREFIX.md`` (a table per curve: final return, balance error and success rate, mean ± s.e.,
-the iterations each seed needed to reach a success rate of 50%, and the jobs whose
-metrics.json does not say "completed", e.g. a diverged run), by default
+``PREFIX.md`` (a table per curve: the final return and the task's own evaluation figures,
+mean ± s.e., the iterations each seed needed to reach a success rate of 50% where the task
+reports ``success_rate``, and the jobs whose metrics.json does not say "completed", e.g. a
+diverged run), by default
 ``SWEEP_DIR/plot.*``, and prints the table. Several sweeps are drawn in one panel (e.g.
 model-based beside model-free PI-REPS, against real episodes: ``--x samples``).
+
+The figures are the ``eval/…`` tags the jobs logged: the return and whatever the task's
+``metrics`` reports (``balance_error`` and ``success_rate`` for the swing-up,
+``upright_error``, ``success_rate`` and ``cart_offset`` for the cart-pole example);
+``--metrics`` picks others (e.g. ``eval/pi_objective``, ``train/return``).
 """
 
 from __future__ import annotations
@@ -30,7 +36,10 @@ import yaml
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-DEFAULT_METRICS = ("eval/return", "eval/balance_error", "eval/success_rate")
+RETURN_TAG = "eval/return"
+# Logged by every evaluation, but not drawn unless asked for (--metrics).
+NOT_DRAWN = ("eval/pi_objective",)
+SUCCESS_TAG = "eval/success_rate"
 SUCCESS_LEVEL = 0.5  # "iterations to success": first evaluation with this success rate
 LABELS = {  # the paper's names for the methods
     "pireps": "PI-REPS",
@@ -166,7 +175,7 @@ def group_runs(runs: list[Run]) -> dict[tuple[tuple[str, str], ...], list[Run]]:
 
 def _sort_key(key):
     out = []
-    for name, value in key:
+    for _name, value in key:
         try:
             out.append((0, float(value), ""))
         except ValueError:
@@ -197,13 +206,25 @@ def samples_at(runs: list[Run], steps: np.ndarray) -> np.ndarray:
     return np.array([series.get(int(s), s * per_iteration) for s in steps])
 
 
+def evaluation_tags(runs: list[Run]) -> list[str]:
+    """The ``eval/…`` figures the runs logged: the return first, then the task's own in the
+    order they were logged; timings and the PI objective left out (`NOT_DRAWN`)."""
+    found: dict[str, None] = {}
+    for run in runs:
+        found.update(dict.fromkeys(t for t in run.series if t.startswith("eval/")))
+    own = [
+        t for t in found if t != RETURN_TAG and t not in NOT_DRAWN and not t.startswith("eval/time")
+    ]
+    return ([RETURN_TAG] if RETURN_TAG in found else []) + own
+
+
 def iterations_to_success(run: Run, level: float = SUCCESS_LEVEL) -> int | None:
-    rates = run.series.get("eval/success_rate", {})
+    rates = run.series.get(SUCCESS_TAG, {})
     return next((s for s in sorted(rates) if rates[s] >= level), None)
 
 
-def summarize(groups) -> list[dict]:
-    """Per curve: seeds, final eval figures (mean, s.e.), iterations to success per seed."""
+def summarize(groups, tags: list[str]) -> list[dict]:
+    """Per curve: seeds, final figures of ``tags`` (mean, s.e.), iterations to success per seed."""
     rows = []
     for key, runs in groups.items():
         row: dict = {
@@ -213,7 +234,7 @@ def summarize(groups) -> list[dict]:
                 f"{r.path.name}: {r.status}" for r in runs if r.status != "completed"
             ],
         }
-        for tag in DEFAULT_METRICS:
+        for tag in tags:
             finals = [r.series[tag][max(r.series[tag])] for r in runs if r.series.get(tag)]
             if finals:
                 se = (
@@ -222,38 +243,58 @@ def summarize(groups) -> list[dict]:
                     else 0.0
                 )
                 row[tag] = (float(np.mean(finals)), se)
-        row["iterations"] = max(
-            (max(r.series[DEFAULT_METRICS[0]]) for r in runs if r.series.get(DEFAULT_METRICS[0])),
-            default=None,
-        )
+        logged = [max(r.series[t]) for t in tags for r in runs if r.series.get(t)]
+        row["iterations"] = max(logged, default=None)
         row["samples"] = max(runs[0].series.get("train/samples", {0: 0.0}).values())
-        row["iterations_to_success"] = [iterations_to_success(r) for r in runs]
+        if any(r.series.get(SUCCESS_TAG) for r in runs):
+            row["iterations_to_success"] = [iterations_to_success(r) for r in runs]
         rows.append(row)
     return rows
 
 
-def summary_table(rows: list[dict]) -> str:
-    lines = [
-        "| curve | seeds | iterations | final return | balance error (rad) | success rate | iterations to 50% success |",
-        "|---|---|---|---|---|---|---|",
-    ]
+def _column_title(tag: str) -> str:
+    if tag == RETURN_TAG:
+        return "final return"
+    return TITLES.get(tag, tag.removeprefix("eval/").replace("_", " "))
+
+
+def _mean_and_se(tag: str, figure: tuple[float, float] | None) -> str:
+    """``mean ± s.e.``: rates in percent, returns and other large figures without decimals."""
+    if figure is None:
+        return "–"
+    mean, se = figure
+    if tag.endswith("_rate"):
+        return f"{100 * mean:.1f}% ± {100 * se:.1f}"
+    if tag.endswith(("return", "pi_objective")) or abs(mean) >= 1000:
+        return f"{mean:,.0f} ± {se:,.0f}"
+    return f"{mean:.3f} ± {se:.3f}"
+
+
+def summary_table(rows: list[dict], tags: list[str]) -> str:
+    success = any("iterations_to_success" in row for row in rows)
+    header = ["curve", "seeds", "iterations", *(_column_title(t) for t in tags)]
+    header += ["iterations to 50% success"] if success else []
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
-        ret, bal, suc = (row.get(t, (float("nan"), float("nan"))) for t in DEFAULT_METRICS)
-        reached = [i for i in row["iterations_to_success"] if i is not None]
         seeds = (
             f"{row['seeds']} ({len(row['not_completed'])} not completed)"
             if row["not_completed"]
             else row["seeds"]
         )
-        its = (
-            f"{int(np.median(reached))} (median; {len(reached)}/{row['seeds']} seeds)"
-            if reached
-            else f"not reached (0/{row['seeds']})"
-        )
-        lines.append(
-            f"| {row['curve']} | {seeds} | {row['iterations']} | {ret[0]:,.0f} ± {ret[1]:,.0f} | {bal[0]:.3f} ± {bal[1]:.3f} "
-            f"| {100 * suc[0]:.1f}% ± {100 * suc[1]:.1f} | {its} |"
-        )
+        cells = [
+            row["curve"],
+            str(seeds),
+            str(row["iterations"]),
+            *(_mean_and_se(t, row.get(t)) for t in tags),
+        ]
+        if success:
+            reached = [i for i in row.get("iterations_to_success", []) if i is not None]
+            cells.append(
+                f"{int(np.median(reached))} (median; {len(reached)}/{row['seeds']} seeds)"
+                if reached
+                else f"not reached (0/{row['seeds']})"
+            )
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -283,9 +324,9 @@ def plot(
             if log_x:  # symlog: the initial policy sits at 0
                 ax.set_xscale("symlog", linthresh=10)
             ax.set_title(TITLES.get(tag, tag), fontsize=9)
-            if tag.endswith("return") or tag.endswith("pi_objective"):
+            if tag.endswith(("return", "pi_objective")):
                 ax.set_yscale("symlog", linthresh=1e4)
-            elif tag.endswith("balance_error"):
+            elif tag.endswith("_error"):  # balance_error, upright_error, …
                 ax.set_yscale("log")
             ax.grid(alpha=0.3)
             if row == 0 and col == 0:
@@ -306,7 +347,10 @@ def main(argv: list[str] | None = None) -> int:
         default="auto",
         help="x axis; auto: both where the sweep varies N, else iterations",
     )
-    parser.add_argument("--metrics", default=",".join(DEFAULT_METRICS), help="comma-separated tags")
+    parser.add_argument(
+        "--metrics",
+        help="comma-separated tags (default: eval/return and the task's own eval/ figures)",
+    )
     parser.add_argument("--out", type=Path, help="output prefix (default SWEEP_DIR/plot)")
     parser.add_argument("--title", help="default: the sweep's folder names")
     parser.add_argument("--dpi", type=int, default=110, help="of the PNG")
@@ -342,9 +386,11 @@ def main(argv: list[str] | None = None) -> int:
         "both": ["iteration", "samples"],
     }.get(args.x, [args.x])
     title = args.title or " + ".join("/".join(d.resolve().parts[-2:]) for d in args.sweep_dir)
+    figures = evaluation_tags(runs)  # the table's columns, whatever is drawn
+    tags = args.metrics.split(",") if args.metrics else figures
     fig = plot(
         groups,
-        args.metrics.split(","),
+        tags,
         axes_x,
         title,
         dpi=args.dpi,
@@ -355,8 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out.with_suffix(".png"))
     fig.savefig(out.with_suffix(".pdf"))
-    rows = summarize(groups)
-    table = summary_table(rows)
+    rows = summarize(groups, figures)
+    table = summary_table(rows, figures)
     out.with_suffix(".md").write_text(f"# {title}\n\n{table}\n")
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
     print(table)

@@ -7,7 +7,10 @@
 Reads every job directory under the given one (a directory with ``metrics.json`` or Hydra's
 ``.hydra/``), so it works on one sweep, on many, or on single runs. A job that failed, was
 interrupted, is still running or was killed, never wrote ``metrics.json`` or wrote an
-unreadable one gets a row that says so; it never stops the summary.
+unreadable one gets a row that says so; it never stops the summary. The figures shown are
+the ``eval/…`` ones the jobs logged: the task's own (``balance_error`` and ``success_rate``
+for the swing-up, ``upright_error``, ``success_rate`` and ``cart_offset`` for the cart-pole
+example, whatever a task's ``metrics`` returns), then ``return`` and ``pi_objective``.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from omegaconf import OmegaConf
 
 from pireps_torch.logger import flatten_config
 
-DEFAULT_METRICS = ("eval/balance_error", "eval/success_rate", "eval/return", "eval/pi_objective")
+# The figures every task's evaluation reports; the task's own ones come before them.
+COMMON_METRICS = ("eval/return", "eval/pi_objective")
 # Settings never worth a column: they do not change what a job computes.
 IGNORED_KEYS = ("progress", "resume", "eval_every", "checkpoint_every", "eval_samples")
 
@@ -66,22 +70,45 @@ def read_job(job: Path) -> dict[str, Any]:
     # A job's last word was "running": it is still going, or it was killed (SIGKILL, OOM,
     # node failure) after its last checkpoint; resume=auto continues it.
     row["status"] = "incomplete" if status == "running" else status
-    row["final"] = {k: _number(v) for k, v in (metrics.get("final") or {}).items()}
+    final = metrics.get("final") or _last_evaluation(metrics.get("history"))
+    row["final"] = {k: _number(v) for k, v in final.items()}
     row["progress"] = f"{metrics.get('iteration', '?')}/{metrics.get('iterations', '?')}"
     row["wall_s"] = _number(metrics.get("wall_time_total_s", metrics.get("wall_time_s")))
     row["error"] = str(metrics.get("error", ""))
     return row
 
 
+def _last_evaluation(history: Any) -> dict[str, Any]:
+    """The ``eval/…`` figures of the latest history row that has any (an older metrics.json
+    without ``final``)."""
+    for row in reversed(history if isinstance(history, list) else []):
+        figures = (
+            {k: v for k, v in row.items() if k.startswith("eval/")} if isinstance(row, dict) else {}
+        )
+        if figures:
+            return figures
+    return {}
+
+
+def evaluation_metrics(rows: list[dict[str, Any]]) -> list[str]:
+    """The ``eval/…`` figures the jobs logged, the task's own first (in the order the jobs
+    report them), then return and PI objective; evaluation timings left out."""
+    found: dict[str, None] = {}
+    for row in rows:
+        found.update(dict.fromkeys(k for k in row["final"] if k.startswith("eval/")))
+    own = [k for k in found if k not in COMMON_METRICS and not k.startswith("eval/time")]
+    return own + [k for k in COMMON_METRICS if k in found]
+
+
 def _load_yaml_config(path: Path) -> dict[str, Any]:
     """Hydra's record of a job's config, interpolations resolved where they can be."""
     try:
         config = OmegaConf.load(path)
-    except Exception:  # unreadable: the row still shows the job, without its settings
+    except Exception:  # noqa: BLE001 - any unreadable record: the row still shows the job
         return {}
     try:
         return OmegaConf.to_container(config, resolve=True)
-    except Exception:  # e.g. ${hydra:…}, which only resolves inside a Hydra job
+    except Exception:  # noqa: BLE001 - e.g. ${hydra:…}, which resolves only inside a Hydra job
         return OmegaConf.to_container(config, resolve=False)
 
 
@@ -116,10 +143,7 @@ def tabulate(
 ) -> tuple[list[str], list[list[str]]]:
     """Header and cells: job, the varying settings, status, progress, figures, wall time, error."""
     if metrics is None:
-        present = {k for row in rows for k in row["final"]}
-        metrics = [k for k in DEFAULT_METRICS if k in present] or sorted(
-            k for k in present if not k.startswith("eval/time")
-        )
+        metrics = evaluation_metrics(rows)
     axes = varying_keys(rows)
     header = ["job", *axes, "status", "iteration", *metrics, "wall_s", "error"]
     cells = []
@@ -151,7 +175,7 @@ def _format(value: Any) -> str:
 
 def render(header: list[str], cells: list[list[str]], fmt: str) -> str:
     if fmt == "json":
-        return json.dumps([dict(zip(header, row)) for row in cells], indent=1)
+        return json.dumps([dict(zip(header, row, strict=True)) for row in cells], indent=1)
     if fmt == "csv":
         out = io.StringIO()
         writer = csv.writer(out)
@@ -162,9 +186,12 @@ def render(header: list[str], cells: list[list[str]], fmt: str) -> str:
     widths = [
         max(len(h), *(len(r[i]) for r in cells)) if cells else len(h) for i, h in enumerate(header)
     ]
-    lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(header, widths)) + " |"]
+    lines = ["| " + " | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)) + " |"]
     lines.append("|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    lines += ["| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |" for row in cells]
+    lines += [
+        "| " + " | ".join(c.ljust(w) for c, w in zip(row, widths, strict=True)) + " |"
+        for row in cells
+    ]
     return "\n".join(lines)
 
 
@@ -175,7 +202,11 @@ def _shorten(cell: str, limit: int = 110) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("sweep_dir", type=Path, help="a multirun directory (or any folder of runs)")
-    parser.add_argument("--metrics", help="comma-separated final figures to show, e.g. eval/return")
+    parser.add_argument(
+        "--metrics",
+        help="comma-separated final figures to show, e.g. eval/return (default: every eval/ "
+        "figure the jobs logged, the task's own first)",
+    )
     parser.add_argument("--format", choices=("table", "csv", "json"), default="table")
     parser.add_argument("--strict", action="store_true", help="exit 1 unless every job completed")
     args = parser.parse_args(argv)
