@@ -1,15 +1,14 @@
-"""One object owns every sink of a run: TensorBoard scalars and hparams, the metrics.json history."""
+"""One object owns a run's TensorBoard sink: scalars, hparams and images, with the list of tag groups."""
 
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from torch.utils.tensorboard import SummaryWriter
+from torch.utils.tensorboard import FileWriter, SummaryWriter
 from torch.utils.tensorboard.summary import hparams as hparams_summary
 
 TAG_GROUPS = ("train", "eval", "dual", "policy", "model", "time")
@@ -18,13 +17,13 @@ HParamValue = int | float | str
 
 
 class RunLogger:
-    """Writes scalars to TensorBoard under ``log_dir`` and keeps a JSON-able history.
+    """Writes a run's scalars, hparams and images to TensorBoard under ``log_dir/tb``.
 
-    Tags are grouped ``train/…``, ``eval/…``, ``dual/…``, ``policy/…``, ``time/…``.
+    Tags are grouped ``train/…``, ``eval/…``, ``dual/…``, ``policy/…``, ``model/…``, ``time/…``.
+    (The history and metrics.json are the run's record: `pireps_torch.training.persistence`.)
 
     Args:
         log_dir: the run's output directory; TensorBoard events go to ``log_dir/tb``.
-        history: the history of an earlier session of this run (a resumed run continues it).
         purge_step: when continuing in the same directory, the first step this session
             writes; TensorBoard hides every event an earlier session wrote at this step or
             later, so a step logged before a crash and again after the resume shows once.
@@ -34,56 +33,47 @@ class RunLogger:
         self,
         *,
         log_dir: str | os.PathLike,
-        history: list[dict[str, float]] | None = None,
         purge_step: int | None = None,
     ) -> None:
         self.log_dir = Path(log_dir)
         self.tensorboard_dir = self.log_dir / "tb"
         self.writer = SummaryWriter(log_dir=str(self.tensorboard_dir), purge_step=purge_step)
-        self.history: list[dict[str, float]] = [dict(row) for row in history or []]
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
         """Record scalars for one iteration; each tag must be ``group/name``."""
-        self._write(step, metrics)
-        self.history.append({"iteration": step, **metrics})
-
-    def _write(self, step: int, metrics: Mapping[str, float]) -> None:
         for tag, value in metrics.items():
             if tag.split("/", 1)[0] not in TAG_GROUPS:
                 raise ValueError(f"tag {tag!r} must start with one of {TAG_GROUPS}")
             self.writer.add_scalar(tag, value, step)
 
-    def replay(self) -> None:
-        """Write the inherited history to TensorBoard (a run continued in a new directory)."""
-        for row in self.history:
-            self._write(int(row["iteration"]), {k: v for k, v in row.items() if k != "iteration"})
+    def replay(self, history: list[dict[str, float]]) -> None:
+        """Write an inherited history to TensorBoard (a run continued in a new directory)."""
+        for row in history:
+            self.log(int(row["iteration"]), {k: v for k, v in row.items() if k != "iteration"})
 
     def log_hparams(self, hparams: Mapping[str, HParamValue], metric_tags: list[str]) -> None:
-        """Record the run's settings for TensorBoard's HParams tab, in this run's own events.
+        """Record the run's settings for TensorBoard's HParams tab, in this run's own directory.
 
-        ``SummaryWriter.add_hparams`` would open a second run per call; writing the summaries
-        into the run's own file instead makes each run one row, whose metric columns are the
-        latest values of the scalars ``metric_tags``.
+        ``SummaryWriter.add_hparams`` would open a second run (a subdirectory) per call and
+        write its metric values as scalars. TensorBoard reads every event file of a directory
+        as one run, so a second public `FileWriter` on ``tb/`` makes each run one row, whose
+        metric columns are the latest values of the scalars ``metric_tags``.
         """
-        experiment, session_start, _ = hparams_summary(dict(hparams), dict.fromkeys(metric_tags, 0.0))
-        writer = self.writer._get_file_writer()
-        writer.add_summary(experiment)
-        writer.add_summary(session_start)
+        experiment, session_start, _ = hparams_summary(
+            dict(hparams), dict.fromkeys(metric_tags, 0.0)
+        )
+        writer = FileWriter(str(self.tensorboard_dir))
+        try:
+            writer.add_summary(experiment)
+            writer.add_summary(session_start)
+        finally:
+            writer.close()
 
     def log_image(self, tag: str, image: Any, step: int) -> None:
         """An RGB image (H, W, 3), uint8, e.g. the rendered swing-up of the final policy."""
         if tag.split("/", 1)[0] not in TAG_GROUPS:
             raise ValueError(f"tag {tag!r} must start with one of {TAG_GROUPS}")
         self.writer.add_image(tag, image, step, dataformats="HWC")
-
-    def write_json(self, name: str, payload: dict[str, Any]) -> Path:
-        """Atomically write ``payload`` (plus the history) to ``log_dir/name``."""
-        path = self.log_dir / name
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        with open(tmp, "w") as f:
-            json.dump(_finite({**payload, "history": self.history}), f, indent=1)
-        os.replace(tmp, path)
-        return path
 
     def flush(self) -> None:
         self.writer.flush()
@@ -110,14 +100,3 @@ def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, HPa
         else:
             flat[name] = json.dumps(value, default=str)
     return flat
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN/Inf: write them as strings so the file stays valid."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj

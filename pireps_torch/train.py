@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import inspect
+import itertools
 import logging
 import re
 import sys
@@ -24,16 +25,19 @@ from typing import Any
 import hydra
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import InstantiationException
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from hydra.utils import get_class, instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
-from tqdm import tqdm
 
 from pireps_torch.checkpoint import checkpoint_file
 from pireps_torch.tasks.base import resolve_dtype
-from pireps_torch.trainer import Trainer, TrainingFailed, check_compatible
+from pireps_torch.training import ProgressCallback, Trainer, TrainingFailed
+
+# MERGE: from pireps_torch.compatibility import check_compatible (core's)
+from pireps_torch.training.compatibility_shim import check_compatible
 from pireps_torch.validation import (
     ConfigError,
     check_bool,
@@ -45,6 +49,8 @@ from pireps_torch.validation import (
 log = logging.getLogger("pireps_torch")
 
 RESUME_AUTO = "auto"
+# The value of hydra.sweeper._target_ that names Hydra's default sweeper (a config string; no
+# private module is imported).
 BASIC_SWEEPER = "hydra._internal.core_plugins.basic_sweeper.BasicSweeper"
 
 
@@ -86,7 +92,9 @@ def _build(group: str, node: DictConfig, **kwargs: Any) -> Any:
             raise ConfigError(f"{group}.{cause}") from cause
         if isinstance(cause, ImportError):
             last = str(cause).strip().splitlines()[-1]
-            raise ConfigError(f"{group}._target_={node._target_!r} cannot be imported: {last}") from cause
+            raise ConfigError(
+                f"{group}._target_={node._target_!r} cannot be imported: {last}"
+            ) from cause
         raise ConfigError(f"{group}: {cause or err}") from err
 
 
@@ -94,13 +102,15 @@ def _explain_type_error(group: str, node: DictConfig, err: TypeError) -> str:
     """``unexpected keyword argument 'x'`` → ``group.x is not a setting of …; allowed: …``."""
     try:
         params = inspect.signature(get_class(node._target_)).parameters
-    except Exception:  # not a class, or not importable: keep Python's words
+    except (ImportError, ValueError, TypeError):  # not importable, not a class: Python's words
         return f"{group}: {err}"
     named = [p for p in params.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
     allowed = ", ".join(p.name for p in named if p.name != "self")
     unexpected = re.search(r"unexpected keyword argument '(\w+)'", str(err))
     if unexpected:
-        return f"{group}.{unexpected.group(1)} is not a setting of {node._target_}; allowed: {allowed}"
+        return (
+            f"{group}.{unexpected.group(1)} is not a setting of {node._target_}; allowed: {allowed}"
+        )
     missing = re.findall(r"'(\w+)'", str(err)) if "missing" in str(err) else []
     if missing:
         return f"{group}.{missing[0]} is required by {node._target_} and not set"
@@ -137,8 +147,11 @@ def build(cfg: DictConfig) -> dict[str, Any]:
                 f"policy.{key}={given!r} does not fit the task, whose {key} is {value}; "
                 f"leave policy.{key} unset, the policy takes it from the task"
             )
+    # MERGE: delete policy_kwargs here and in the result (core's checkpoint takes the kwargs
+    # from policy.constructor_arguments()); tests/test_policies.py still reads it today
     policy_kwargs = {
-        k: v for k, v in OmegaConf.to_container(cfg.policy, resolve=True).items()
+        k: v
+        for k, v in OmegaConf.to_container(cfg.policy, resolve=True).items()
         if k not in ("_target_", "dtype", "device")
     }
     policy_kwargs.update(dims)
@@ -164,7 +177,9 @@ def resume_point(cfg: DictConfig, output_dir: Path) -> Path | None:
         raise ConfigError(f"resume={resume!r}: no such run directory or checkpoint")
     point = checkpoint_file(path)
     if not point.is_file():
-        raise ConfigError(f"resume={resume!r}: {point} does not exist (that run wrote no checkpoint)")
+        raise ConfigError(
+            f"resume={resume!r}: {point} does not exist (that run wrote no checkpoint)"
+        )
     return point
 
 
@@ -172,9 +187,15 @@ def make_trainer(cfg: DictConfig, output_dir: str | Path) -> Trainer:
     """The `Trainer` a composed config describes, writing to ``output_dir``."""
     output_dir = Path(output_dir)
     return Trainer(
-        **build(cfg), output_dir=output_dir, iterations=cfg.iterations, eval_every=cfg.eval_every,
-        eval_samples=cfg.eval_samples, checkpoint_every=cfg.checkpoint_every, seed=cfg.seed,
-        config=OmegaConf.to_container(cfg, resolve=True), resume_from=resume_point(cfg, output_dir),
+        **build(cfg),
+        output_dir=output_dir,
+        iterations=cfg.iterations,
+        eval_every=cfg.eval_every,
+        eval_samples=cfg.eval_samples,
+        checkpoint_every=cfg.checkpoint_every,
+        seed=cfg.seed,
+        config=OmegaConf.to_container(cfg, resolve=True),
+        resume_from=resume_point(cfg, output_dir),
     )
 
 
@@ -198,21 +219,11 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     if HydraConfig.get().mode == RunMode.MULTIRUN and resume not in (None, RESUME_AUTO):
         raise ConfigError(_MULTIRUN_RESUME.format(resume))
     trainer = make_trainer(cfg, output_dir)
-    bar = tqdm(total=cfg.iterations, desc="PI-REPS", disable=not cfg.progress, dynamic_ncols=True)
-    shown: dict[str, float] = {}
-
-    def progress(iteration: int, metrics: dict[str, float]) -> None:
-        for key in ("eval/balance_error", "eval/success_rate", "eval/return"):
-            if key in metrics:
-                shown[key.split("/")[1]] = metrics[key]
-        shown["return"] = metrics["train/return"]
-        bar.set_postfix({k: f"{v:.4g}" for k, v in shown.items()}, refresh=False)
-        bar.update(iteration - bar.n)
-
+    progress = ProgressCallback(total=cfg.iterations, enabled=cfg.progress)
     try:
         summary = trainer.run(callback=progress)
     finally:
-        bar.close()
+        progress.close()
     resumed = summary["resumed_from"]
     if not resumed:
         first = f"finished {cfg.iterations} iterations in {summary['wall_time_s']:.1f} s"
@@ -224,7 +235,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             f"{resumed[-1]}) in {summary['wall_time_s']:.1f} s"
         )
     lines = [first]
-    lines += [f"  {k}: {v:.6g}" for k, v in summary["final"].items() if not k.startswith("eval/time")]
+    lines += [
+        f"  {k}: {v:.6g}" for k, v in summary["final"].items() if not k.startswith("eval/time")
+    ]
     lines += [
         f"  outputs: {output_dir} (metrics.json, checkpoint.pt)",
         f"  tensorboard --logdir {summary['tensorboard_dir']}",
@@ -257,17 +270,28 @@ def _validate_or_exit(config: DictConfig, output_dir: Path | None, where: str = 
 
 
 def _sweep_jobs(config: DictConfig) -> list[list[str]] | None:
-    """Every job's overrides of a basic-sweeper multirun (None for other sweepers)."""
-    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-    from hydra.core.override_parser.overrides_parser import OverridesParser
+    """Every job's overrides of a basic-sweeper multirun (None for other sweepers, and for a
+    sweep the basic sweeper cannot run).
 
+    The cartesian product of the swept values, in the order the basic sweeper runs them
+    (a key given twice keeps its first place and its last value), made with the public
+    override parser: Hydra has no public call that expands a sweep.
+    """
     if OmegaConf.select(config, "hydra.sweeper._target_") != BASIC_SWEEPER:
         return None
     params = OmegaConf.select(config, "hydra.sweeper.params") or {}
     arguments = [f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task)
     parser = OverridesParser.create(config_loader=GlobalHydra.instance().config_loader())
-    overrides = parser.parse_overrides(arguments)
-    return [list(job) for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+    choices: dict[str, list[str]] = {}
+    for override in parser.parse_overrides(arguments):
+        key = override.get_key_element()
+        if not override.is_sweep_override():
+            choices[key] = [f"{key}={override.get_value_element_as_str()}"]
+        elif override.is_discrete_sweep():
+            choices[key] = [f"{key}={value}" for value in override.sweep_string_iterator()]
+        else:  # interval(): the basic sweeper refuses it itself when the multirun starts
+            return None
+    return [list(job) for job in itertools.product(*choices.values())]
 
 
 class ValidateConfig(Callback):

@@ -1,0 +1,82 @@
+"""Training in one call, from plain Python.
+
+Example:
+    >>> import pireps_torch as pt
+    >>> task = pt.SwingUpTask()                          # the paper's double link
+    >>> policy = pt.LinearGaussianPolicy.for_task(task)
+    >>> summary = pt.train(task, policy, pt.PIREPS(), iterations=100, output_dir="runs/double_link")
+    >>> policy = pt.load_policy("runs/double_link")
+    >>> u = policy.act(t, x)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from typing import Any
+
+from pireps_torch.algorithms.base import Algorithm
+from pireps_torch.policies.base import Policy
+from pireps_torch.tasks.base import Task
+from pireps_torch.training.callbacks import Callback, IterationFunction
+from pireps_torch.training.loop import Trainer
+
+
+def train(
+    task: Task,
+    policy: Policy,
+    algorithm: Algorithm,
+    *,
+    iterations: int = 100,
+    output_dir: str | os.PathLike,
+    seed: int = 0,
+    eval_every: int = 10,
+    eval_samples: int = 1000,
+    checkpoint_every: int = 10,
+    callbacks: Iterable[Callback | IterationFunction] = (),
+    resume_from: str | os.PathLike | None = None,
+) -> dict[str, Any]:
+    """Train ``policy`` (in place) on ``task`` with ``algorithm``; the run goes to ``output_dir``.
+
+    Writes TensorBoard events (``tb/``), ``metrics.json`` and ``checkpoint.pt``, which
+    ``load_policy(output_dir)`` reloads. The arguments are those of `Trainer`.
+
+    Args:
+        task: the control problem, e.g. ``SwingUpTask()``.
+        policy: the policy to improve, e.g. ``LinearGaussianPolicy.for_task(task)``.
+        algorithm: e.g. ``PIREPS()``.
+        iterations: policy updates in all (a resumed run counts those already done).
+        output_dir: the run's directory; a fresh run refuses one that holds a checkpoint.
+        seed: seeds the training stream (evaluation and the picture use their own).
+        eval_every: evaluate the mean policy every this many iterations (and at 0 and the end).
+        eval_samples: fresh noisy rollouts per evaluation.
+        checkpoint_every: write the checkpoint every this many iterations (and at the end).
+        callbacks: `pireps_torch.training.Callback` objects, or functions
+            ``f(iteration, metrics)`` called after each iteration.
+        resume_from: a run directory (or checkpoint) to continue; ``output_dir`` itself
+            continues the run in place.
+
+    Returns:
+        The run's summary, as in metrics.json: ``status``, ``final`` (the last evaluation's
+        ``eval/…`` figures), ``wall_time_s``, ``output_dir``, ``history`` excluded.
+
+    Raises:
+        TrainingFailed: a numerical fault stopped the run; the last good checkpoint is kept.
+        ConfigError: the parts do not fit together, or the resume point does not fit.
+    """
+    trainer = Trainer(
+        task=task,
+        policy=policy,
+        algorithm=algorithm,
+        output_dir=output_dir,
+        iterations=iterations,
+        eval_every=eval_every,
+        eval_samples=eval_samples,
+        checkpoint_every=checkpoint_every,
+        seed=seed,
+        callbacks=callbacks,
+        resume_from=resume_from,
+    )
+    # MERGE: with pireps_torch.describe in, a config of the parts' descriptions here would let
+    # a resumed plain-Python run check its settings as the command line's does
+    return trainer.run()

@@ -1,0 +1,61 @@
+"""Numerical faults that stop a run, and the error that reports them (`TrainingFailed`)."""
+
+from __future__ import annotations
+
+import torch
+
+from pireps_torch.policies.base import Policy
+from pireps_torch.rollout import Trajectories
+
+# What stops a run in the iteration it happens (RolloutDiverged is a FloatingPointError).
+FAULTS = (FloatingPointError, torch.linalg.LinAlgError)
+
+
+class TrainingFailed(RuntimeError):
+    """Training stopped on a numerical fault; the last good checkpoint is kept.
+
+    Attributes:
+        iteration: the iteration that failed.
+        checkpoint_iteration: the iteration of the checkpoint on disk (None if none yet).
+    """
+
+    def __init__(self, message: str, *, iteration: int, checkpoint_iteration: int | None) -> None:
+        super().__init__(message)
+        self.iteration, self.checkpoint_iteration = iteration, checkpoint_iteration
+
+    def __reduce__(self):  # picklable for process-based sweep launchers
+        return (_training_failed, (str(self), self.iteration, self.checkpoint_iteration))
+
+
+def _training_failed(message: str, iteration: int, checkpoint: int | None) -> TrainingFailed:
+    return TrainingFailed(message, iteration=iteration, checkpoint_iteration=checkpoint)
+
+
+def check_finite_batch(traj: Trajectories) -> None:
+    """Rewards and log-ratios of finite states can still overflow; the dual must not see them.
+
+    Raises:
+        FloatingPointError: naming the field, the first bad step and how many samples.
+    """
+    for name in ("rewards", "log_ratio", "controls"):
+        values = getattr(traj, name)
+        if not torch.isfinite(values).all():
+            finite = torch.isfinite(values).reshape(values.shape[0], values.shape[1], -1)
+            bad = ~finite.all(-1)  # (T, N)
+            step = int(bad.any(-1).nonzero()[0])
+            raise FloatingPointError(
+                f"the rollout's {name} are NaN/Inf first at step {step} "
+                f"({int(bad[step].sum())} of {traj.num_samples} samples)"
+            )
+
+
+def check_finite_policy(policy: Policy) -> None:
+    """Raises FloatingPointError naming every policy tensor with non-finite entries."""
+    bad = {
+        name: int((~torch.isfinite(value)).sum())
+        for name, value in policy.state_dict().items()
+        if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all()
+    }
+    if bad:
+        parts = ", ".join(f"{name}: {count} non-finite" for name, count in bad.items())
+        raise FloatingPointError(f"the update left a non-finite policy ({parts})")
