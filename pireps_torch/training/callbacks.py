@@ -171,12 +171,14 @@ class SwingUpPictureCallback(Callback):
 
 
 class ProgressCallback(Callback):
-    """A tqdm progress bar showing the latest evaluation and training return.
+    """A tqdm progress bar showing the latest evaluation and training return (the CLI's).
+
+    Call `close` when the run ends, however it ends.
 
     Args:
         total: iterations in all.
         enabled: False shows nothing.
-    Call `close` when the run ends, however it ends.
+        desc: the bar's label.
     """
 
     SHOWN = ("eval/balance_error", "eval/success_rate", "eval/return")
