@@ -349,6 +349,7 @@ def test_algorithm_state_round_trips_through_plain_values(tmp_path):
         named=_NamedState(2, [torch.ones(2), torch.zeros(1)]), extra={"a": [1, 2.5, None]},
     )
     plain = state_to_plain(state)
+    # MERGE: drop policy_kwargs={} here and below (core's save_checkpoint asks the policy)
     save_checkpoint(tmp_path / "c.pt", policy=LinearGaussianPolicy(horizon=1, state_dim=1, action_dim=1),
                     policy_kwargs={}, iteration=0, extra={"algorithm_state": plain})
     loaded = load_checkpoint(tmp_path / "c.pt")["algorithm_state"]  # weights_only=True
