@@ -1,15 +1,36 @@
-"""pireps_torch: policy search for path-integral control (PI-REPS) in PyTorch."""
+"""pireps_torch: policy search for path-integral control (PI-REPS) in PyTorch.
 
-from pireps_torch.algorithms import PIREPS, solve_dual
+Example:
+    >>> import pireps_torch as pt
+    >>> task = pt.SwingUpTask()                          # the paper's double link
+    >>> policy = pt.LinearGaussianPolicy.for_task(task)
+    >>> algorithm = pt.PIREPS()                          # N = 800, ε = 0.9
+    >>> policy = pt.load_policy("runs/double_link")      # after training; built-ins allowed
+    >>> u = task.saturate(policy.act(t, x))              # the command as the system applies it
+"""
+
+from pireps_torch.algorithms import PI2, PIREPS, Algorithm, solve_dual
+from pireps_torch.checkpoint import load_policy, register_policy
+from pireps_torch.compatibility import check_compatible
+from pireps_torch.describe import describe, rebuild
 from pireps_torch.evaluation import evaluate
-from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy, Policy
+from pireps_torch.policies import (
+    GaussianPolicy,
+    LinearGaussianPolicy,
+    MixturePolicy,
+    MLPPolicy,
+    Policy,
+)
 from pireps_torch.rollout import Trajectories, rollout
 from pireps_torch.tasks import LinearQuadraticTask, ObstacleTask, SwingUpTask, Task
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "PI2",
     "PIREPS",
+    "Algorithm",
+    "GaussianPolicy",
     "LinearGaussianPolicy",
     "LinearQuadraticTask",
     "MLPPolicy",
@@ -19,7 +40,12 @@ __all__ = [
     "SwingUpTask",
     "Task",
     "Trajectories",
+    "check_compatible",
+    "describe",
     "evaluate",
+    "load_policy",
+    "rebuild",
+    "register_policy",
     "rollout",
     "solve_dual",
 ]

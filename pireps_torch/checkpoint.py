@@ -1,8 +1,12 @@
 """Checkpoints: plain tensors and containers only, loaded with ``weights_only=True``.
 
 A checkpoint never holds a pickled object, so loading one executes no code from the file.
-The policy is rebuilt from its class path, which must name a class in
-``pireps_torch.policies``, and its keyword arguments.
+The policy is rebuilt from its class path and the keyword arguments it stated itself
+(``policy.constructor_arguments()``, `pireps_torch.describe`), so a checkpoint written by
+the command line and one written from plain Python load alike. The class path only
+selects among classes the caller already has: the built-in policy families, the classes
+registered with `register_policy`, and those passed as ``allowed``; no module the file
+names is imported.
 
 Algorithm state (what `Algorithm.init_state` returns and ``update`` threads through the
 iterations) is stored as plain values too (`state_to_plain`) and rebuilt on resume against
@@ -15,20 +19,21 @@ and ``load_state_dict(plain)`` (returns the restored state) on the state object.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import os
 import pickle
 import re
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from pireps_torch.describe import describe
+from pireps_torch.describe import class_path as _class_path_of_type
+
 FORMAT = "pireps_torch.checkpoint/1"
 REQUIRED_KEYS = ("format", "iteration", "policy_class", "policy_kwargs", "policy_state")
-POLICY_PACKAGE = "pireps_torch.policies."
 
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -46,32 +51,41 @@ def checkpoint_file(path: str | os.PathLike) -> Path:
 
 
 def class_path(obj: object) -> str:
-    cls = type(obj)
-    return f"{cls.__module__}.{cls.__qualname__}"
+    """``"module.QualName"`` of ``obj``'s class."""
+    return _class_path_of_type(type(obj))
 
 
 def save_checkpoint(
     path: str | os.PathLike,
     *,
     policy: torch.nn.Module,
-    policy_kwargs: dict[str, Any],
     iteration: int,
     extra: dict[str, Any] | None = None,
+    policy_kwargs: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write atomically (temp file, then rename), so a crash never leaves half a file.
 
     Args:
         path: destination file.
-        policy: an ``nn.Module`` policy from ``pireps_torch.policies``.
-        policy_kwargs: the keyword arguments that rebuild it (plain values only).
+        policy: an ``nn.Module`` policy that states its constructor arguments
+            (``constructor_arguments()``, e.g. any of ``pireps_torch.policies``); they are
+            stored with its class path and ``state_dict``.
         iteration: iterations completed.
-        extra: more plain data (config, RNG states, metrics).
+        extra: more plain data (config, RNG states, metrics, ``describe(task)``).
+        policy_kwargs: ignored (the policy states its own arguments); accepted so that
+            callers written for the earlier signature keep working.
+
+    Raises:
+        pireps_torch.describe.DescriptionError: the policy does not describe itself.
+        CheckpointError: ``extra`` holds something a safe checkpoint cannot.
     """
+    del policy_kwargs
+    description = describe(policy)
     payload = {
         "format": FORMAT,
         "iteration": int(iteration),
-        "policy_class": class_path(policy),
-        "policy_kwargs": dict(policy_kwargs),
+        "policy_class": description["class"],
+        "policy_kwargs": description["kwargs"],
         "policy_state": policy.state_dict(),
         **(extra or {}),
     }
@@ -209,29 +223,83 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     return payload
 
 
-def load_policy(path: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> torch.nn.Module:
+_REGISTERED_POLICIES: dict[str, type] = {}
+
+
+def register_policy(cls: type) -> type:
+    """Allow `load_policy` to rebuild policies of ``cls`` (a class of your own), in this process.
+
+    Returns ``cls``, so it also works as a class decorator.
+
+    Example:
+        >>> @register_policy
+        ... class ClippedLG(LinearGaussianPolicy): ...
+    """
+    if not (isinstance(cls, type) and issubclass(cls, torch.nn.Module)):
+        raise TypeError(f"register_policy takes an nn.Module policy class, got {cls!r}")
+    _REGISTERED_POLICIES[_class_path_of_type(cls)] = cls
+    return cls
+
+
+def allowed_policy_classes(allowed: Iterable[type] = ()) -> dict[str, type]:
+    """The policy classes `load_policy` may rebuild, by class path: the built-in families,
+    the registered classes and ``allowed``."""
+    from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy
+
+    classes = [LinearGaussianPolicy, MLPPolicy, MixturePolicy, *_REGISTERED_POLICIES.values(), *allowed]
+    for cls in classes:
+        if not (isinstance(cls, type) and issubclass(cls, torch.nn.Module)):
+            raise TypeError(f"allowed takes nn.Module policy classes, got {cls!r}")
+    return {_class_path_of_type(cls): cls for cls in classes}
+
+
+def load_policy(
+    path: str | os.PathLike,
+    *,
+    map_location: str | torch.device = "cpu",
+    allowed: Iterable[type] = (),
+) -> torch.nn.Module:
     """Rebuild the trained policy of a checkpoint (a file, or a run directory holding one).
+
+    Args:
+        path: the checkpoint file or its run directory.
+        map_location: where the policy's tensors go.
+        allowed: policy classes of your own that the checkpoint may name (besides the
+            built-in ones and those registered with `register_policy`). The class is looked
+            up among these; nothing named by the file is imported.
+
+    Raises:
+        CheckpointError: the file is unsafe or malformed, its class is not allowed (the
+            message says how to allow it), or its state does not fit the class.
 
     Example:
         >>> policy = load_policy("outputs/2026-12-13/10-00-00")
         >>> u = policy.act(t, x)
+        >>> mine = load_policy("runs/clipped", allowed=[ClippedLG])
     """
     path = checkpoint_file(path)
     payload = load_checkpoint(path, map_location=map_location)
     target = payload["policy_class"]
-    if not (isinstance(target, str) and target.startswith(POLICY_PACKAGE)):
-        raise CheckpointError(f"checkpoint {path}: policy_class {target!r} is not in {POLICY_PACKAGE}*")
-    module_name, _, class_name = target.rpartition(".")
-    cls = getattr(importlib.import_module(module_name), class_name, None)
-    if not isinstance(cls, type) or not issubclass(cls, torch.nn.Module):
-        raise CheckpointError(f"checkpoint {path}: policy_class {target!r} is not a policy class")
+    classes = allowed_policy_classes(allowed)
+    cls = classes.get(target) if isinstance(target, str) else None
+    if cls is None:
+        short = target.rpartition(".")[2] if isinstance(target, str) else "MyPolicy"
+        raise CheckpointError(
+            f"checkpoint {path}: policy class {target!r} is not allowed; allowed are the built-in "
+            f"and registered classes ({', '.join(sorted(classes))}). If it is a class of your own, "
+            f"import it and pass it: load_policy(path, allowed=[{short}]), or register it once: "
+            f"pireps_torch.register_policy({short})"
+        )
     state = payload["policy_state"]
     kwargs = dict(payload["policy_kwargs"])
     # dtype and device from the first floating tensor (an integer counter must not decide them)
     first = next((v for v in state.values() if isinstance(v, torch.Tensor) and v.is_floating_point()), None)
     if first is not None:
         kwargs.update(dtype=first.dtype, device=first.device)
-    policy = cls(**kwargs)
+    try:
+        policy = cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"checkpoint {path}: {target} cannot be rebuilt from {kwargs}: {err}") from err
     try:
         policy.load_state_dict(state)
     except (RuntimeError, KeyError) as err:

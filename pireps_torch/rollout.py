@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 import torch
 
-from pireps_torch.dynamics.base import clip_torque
 from pireps_torch.gaussian import log_density, standard_normal
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
@@ -69,7 +68,8 @@ def rollout(
         task: the problem (dynamics, x_0 distribution, reward, Σ_ε).
         policy: commands u_t; with ``deterministic`` its mean μ_t(x) without exploration.
         num_samples: N.
-        generator: the only source of randomness (x_0, exploration, control noise).
+        generator: the only source of randomness (x_0, exploration, control noise, and the
+            process noise of a stochastic dynamics, whose ``step`` it is passed to).
         deterministic: run the mean policy (evaluation, ALGORITHM.md §5).
         control_noise: False runs the system without its control noise (ε ≡ 0; e.g. to draw
             the nominal movement); the densities are then those of ε = 0.
@@ -92,7 +92,6 @@ def rollout(
     else:
         noise = torch.zeros_like(commands)
     states[0] = x
-    limit = task.torque_limit
     for t in range(horizon):
         u = policy.mean(t, x) if deterministic else policy.sample(t, x, generator)
         commands[t] = u
@@ -101,8 +100,8 @@ def rollout(
         torch.add(commands[t], noise[t], out=controls[t])
         applied = controls[t]
         if task.clip_command:  # the toolbox: saturate the command, then add the noise
-            applied = clip_torque(u, limit) + noise[t]
-        x = dynamics.step(t, x, applied)
+            applied = task.saturate(u) + noise[t]
+        x = dynamics.step(t, x, applied, generator)
         states[t + 1] = x
     # One reduction finds out whether anything diverged (a NaN or Inf anywhere makes the
     # sum non-finite); only then is the first bad step located.

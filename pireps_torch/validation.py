@@ -6,6 +6,7 @@ command line can prefix the config group (``algorithm.kl_bound must be > 0, got 
 
 from __future__ import annotations
 
+import inspect
 import math
 
 import torch
@@ -86,3 +87,18 @@ def resolve_dtype(dtype: torch.dtype | str) -> torch.dtype:
     if dtype not in _DTYPES:
         raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
     return _DTYPES[dtype]
+
+
+def protocol_members(protocol: type) -> list[str]:
+    """The attributes and methods a ``typing.Protocol`` declares (its own and its bases'),
+    for messages that name what an object lacks."""
+    names: set[str] = set()
+    for base in protocol.__mro__:
+        if base is object or base.__module__ == "typing":
+            continue
+        names |= set(inspect.get_annotations(base))
+        names |= {
+            k for k, v in vars(base).items()
+            if not k.startswith("_") and (callable(v) or isinstance(v, property))
+        }
+    return sorted(names)

@@ -1,6 +1,6 @@
 """Policy-search algorithms: the PI-REPS dual and update, and the paper's baselines."""
 
-from pireps_torch.algorithms.base import Algorithm
+from pireps_torch.algorithms.base import Algorithm, AlgorithmDefaults
 from pireps_torch.algorithms.dual import DualSolution, solve_dual
 from pireps_torch.algorithms.features import quadratic_features, standardize, state_features
 from pireps_torch.algorithms.model_based import ModelBasedState, PIREPSModelBased
@@ -18,6 +18,7 @@ __all__ = [
     "PI2",
     "PIREPS",
     "Algorithm",
+    "AlgorithmDefaults",
     "DualSolution",
     "ModelBasedState",
     "PI2State",

@@ -19,9 +19,10 @@ from dataclasses import dataclass
 
 import torch
 
+from pireps_torch.algorithms.base import AlgorithmDefaults
 from pireps_torch.algorithms.pireps import weighted_ml_update
 from pireps_torch.algorithms.values import path_values
-from pireps_torch.policies.base import Policy
+from pireps_torch.policies.base import HasFeedbackGains, Policy, require_capability
 from pireps_torch.rollout import Trajectories
 from pireps_torch.tasks.base import Task
 from pireps_torch.validation import ConfigError, check_int_at_least, check_positive
@@ -65,12 +66,14 @@ class PI2State:
     """PI² carries nothing from one iteration to the next."""
 
 
-class PI2:
+class PI2(AlgorithmDefaults):
     """PI² / iterative PI control: range-scaled path-value weights, weighted ML fit.
 
     Whether the fit has feedback is the policy's choice (``LinearGaussianPolicy(feedback=…)``).
-    ``open_loop=True`` (``algorithm=pi2_open_loop``) only asserts it: `update` refuses a
-    policy with feedback, so that the open-loop baseline never runs with gains by mistake.
+    ``open_loop=True`` (``algorithm=pi2_open_loop``) only asserts it: `check_policy` (and so
+    `check_compatible` and `update`) refuses a policy with feedback, or one that cannot
+    switch it off (`HasFeedbackGains`), so that the open-loop baseline never runs with gains
+    by mistake.
 
     Args:
         num_samples: N trajectories per iteration (≥ 2).
@@ -86,6 +89,21 @@ class PI2:
     def init_state(self) -> PI2State:
         return PI2State()
 
+    def check_policy(self, policy: Policy) -> None:
+        """With ``open_loop``, refuse a policy with feedback gains.
+
+        Raises:
+            ConfigError: naming the setting that gives an open-loop policy.
+        """
+        if not self.open_loop:
+            return
+        require_capability(policy, HasFeedbackGains, option="algorithm.open_loop")
+        if policy.feedback:
+            raise ConfigError(
+                "algorithm.open_loop: open-loop PI control needs a policy without feedback: "
+                "add policy=linear_gaussian_open_loop (or policy.feedback=false)"
+            )
+
     def weights(self, trajectories: Trajectories, temperature: float) -> torch.Tensor:
         """Per-step weights (T, N) from the path values to come A_t (float64)."""
         return pi2_weights(path_values(trajectories, temperature), self.pi2_h)
@@ -96,13 +114,9 @@ class PI2:
         """One PI² update, in place on ``policy``; returns the (empty) state and metrics.
 
         Raises:
-            ConfigError: ``open_loop`` is set and the policy has feedback.
+            ConfigError: ``open_loop`` is set and the policy has feedback (`check_policy`).
         """
-        if self.open_loop and getattr(policy, "feedback", True):
-            raise ConfigError(
-                "algorithm.open_loop: open-loop PI control needs a policy without feedback: "
-                "add policy=linear_gaussian_open_loop (or policy.feedback=false)"
-            )
+        self.check_policy(policy)
         start = time.perf_counter()
         weights = self.weights(trajectories, task.temperature)
         metrics = {**weight_statistics(weights), "time/dual": time.perf_counter() - start}

@@ -15,17 +15,17 @@ import torch
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.algorithms.values import path_values
-from pireps_torch.gaussian import (
-    entropy_projection,
-    gaussian_entropy,
-    project_psd,
-    weighted_scatter,
+from pireps_torch.algorithms.base import AlgorithmDefaults
+from pireps_torch.gaussian import entropy_projection, gaussian_entropy, weighted_scatter
+from pireps_torch.policies.base import (
+    HasExplorationCovariance,
+    HasStepMeans,
+    Policy,
+    require_capability,
 )
-from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import Trajectories
 from pireps_torch.tasks.base import Task
 from pireps_torch.validation import (
-    ConfigError,
     check_bool,
     check_choice,
     check_int_at_least,
@@ -61,7 +61,7 @@ class WeightResult:
     metrics: dict[str, float] = field(default_factory=dict)
 
 
-class PIREPS:
+class PIREPS(AlgorithmDefaults):
     """Path Integral Relative-Entropy Policy Search.
 
     Args:
@@ -78,7 +78,8 @@ class PIREPS:
             after each fit, the entropy of every step's exploration Gaussian N(0, Σ_t) may
             fall by at most γ nats per update (the bound of MORE, Abdolmaleki et al. 2015),
             met by raising the smallest eigenvalues of Σ_t (`entropy_projection`). Needs a
-            policy with an exploration covariance ``cov`` of shape (T, m, m).
+            policy with an exploration covariance of shape (T, m, m)
+            (`HasExplorationCovariance`).
         time_pooling: beyond the paper. 0 (the paper): each step's policy is fitted to its own
             samples. h ≥ 1: the fit at step t also uses the weighted samples of the steps
             t−h … t+h, with triangular kernel weights (h+1−|s−t|), so that a time-varying
@@ -87,8 +88,8 @@ class PIREPS:
         pool_covariance: with ``time_pooling``, whether the exploration covariance is pooled
             too (True) or fitted from each step's own weighted samples around the pooled
             mean (False: the pooled residuals also hold the change of the law across the
-            2h+1 steps, which inflates the exploration). Needs a policy with ``means`` and
-            ``cov`` (the linear-Gaussian one) when False.
+            2h+1 steps, which inflates the exploration). Needs a policy with
+            `HasStepMeans` and `HasExplorationCovariance` (linear-Gaussian, MLP) when False.
     """
 
     def __init__(
@@ -127,6 +128,19 @@ class PIREPS:
     def init_state(self) -> PIREPSState:
         return PIREPSState()
 
+    def check_policy(self, policy: Policy) -> None:
+        """Refuse a policy that lacks what ``entropy_loss_bound`` or ``pool_covariance=False``
+        work on (`require_capability`).
+
+        Raises:
+            ConfigError: naming the option and what the policy lacks.
+        """
+        if self.entropy_loss_bound is not None:
+            require_capability(policy, HasExplorationCovariance, option="algorithm.entropy_loss_bound")
+        if self.time_pooling > 0 and not self.pool_covariance:
+            for capability in (HasExplorationCovariance, HasStepMeans):
+                require_capability(policy, capability, option="algorithm.pool_covariance=false")
+
     def weights(
         self, trajectories: Trajectories, temperature: float, state: PIREPSState
     ) -> tuple[WeightResult, PIREPSState]:
@@ -162,13 +176,19 @@ class PIREPS:
     def update(
         self, task: Task, policy: Policy, trajectories: Trajectories, state: PIREPSState
     ) -> tuple[PIREPSState, dict[str, float]]:
-        """One PI-REPS policy update, in place on ``policy``; returns the new state and metrics."""
+        """One PI-REPS policy update, in place on ``policy``; returns the new state and metrics.
+
+        Raises:
+            ConfigError: the policy lacks a capability an option needs (`check_policy`,
+                which `check_compatible` runs once before training).
+        """
+        self.check_policy(policy)
         start = time.perf_counter()
         result, state = self.weights(trajectories, task.temperature, state)
         dual_time = time.perf_counter() - start
         previous_cov = None
         if self.entropy_loss_bound is not None:
-            previous_cov = _exploration_cov(policy, "entropy_loss_bound").clone()
+            previous_cov = policy.cov.clone()
         fit_metrics = weighted_ml_update(
             task, policy, trajectories, result.weights, time_pooling=self.time_pooling,
             pool_covariance=self.pool_covariance,
@@ -178,22 +198,14 @@ class PIREPS:
         return state, {**result.metrics, **fit_metrics, "time/dual": dual_time}
 
 
-def _exploration_cov(policy: Policy, option: str) -> torch.Tensor:
-    """The policy's exploration covariances Σ_t (T, m, m), which ``option`` works on."""
-    cov = getattr(policy, "cov", None)
-    if not torch.is_tensor(cov) or cov.ndim != 3:
-        raise ConfigError(
-            f"algorithm.{option} needs a policy with an exploration covariance `cov` "
-            f"(T, m, m), such as LinearGaussianPolicy; {type(policy).__name__} has none"
-        )
-    return cov
-
-
 @torch.no_grad()
-def bound_entropy_loss(policy: Policy, previous_cov: torch.Tensor, max_loss: float) -> dict[str, float]:
+def bound_entropy_loss(
+    policy: HasExplorationCovariance, previous_cov: torch.Tensor, max_loss: float
+) -> dict[str, float]:
     """Raise each fitted Σ_t where needed so that H(Σ_t) ≥ H(Σ_t^previous) − γ (in place).
 
     Args:
+        policy: its ``cov`` (T, m, m) is projected.
         previous_cov: the exploration covariances before the fit, (T, m, m).
         max_loss: γ ≥ 0, nats per update and step.
 
@@ -201,7 +213,7 @@ def bound_entropy_loss(policy: Policy, previous_cov: torch.Tensor, max_loss: flo
         ``policy/entropy_projected``, the share of steps that were raised, and the mean
         exploration std after the projection.
     """
-    cov = _exploration_cov(policy, "entropy_loss_bound")
+    cov = policy.cov
     min_entropy = gaussian_entropy(previous_cov) - max_loss  # (T,)
     projected = min_entropy > gaussian_entropy(cov)
     cov.copy_(entropy_projection(cov, min_entropy))
@@ -252,18 +264,12 @@ def own_step_covariance(
     (ALGORITHM.md §2 step 5 with the mean already fitted).
 
     Args:
+        policy: with `HasStepMeans` and `HasExplorationCovariance`.
         x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).
     """
-    cov, means = _exploration_cov(policy, "pool_covariance=false"), getattr(policy, "means", None)
-    if means is None:
-        raise ConfigError(
-            "algorithm.pool_covariance=false needs a policy with `means` (all steps' mean "
-            f"commands at once), such as LinearGaussianPolicy; {type(policy).__name__} has none"
-        )
-    residual = u_total - means(x)  # (T, N, m)
-    total = weighted_scatter(residual, weights)
-    cov.copy_(project_psd(total - noise_cov, policy.min_std**2))
-    return {"exploration_std": float(torch.diagonal(cov, dim1=-2, dim2=-1).sqrt().mean())}
+    residual = u_total - policy.means(x)  # (T, N, m)
+    policy.fit_exploration(weighted_scatter(residual, weights), noise_cov)
+    return {"exploration_std": float(torch.diagonal(policy.cov, dim1=-2, dim2=-1).sqrt().mean())}
 
 
 def weighted_ml_update(

@@ -1,6 +1,6 @@
 """Batched discrete-time systems: the `Dynamics` protocol and its implementations."""
 
-from .base import Dynamics
+from .base import Dynamics, HasAngles
 from .ensemble import EnsembleDynamics, MLPEnsemble, fit_ensemble
 from .learned import LearnedLinearDynamics, LinearModels, ModelDynamics, fit_linear_models
 from .linear import LinearGaussianDynamics
@@ -9,6 +9,7 @@ from .nlink import NLinkPendulum
 __all__ = [
     "Dynamics",
     "EnsembleDynamics",
+    "HasAngles",
     "LearnedLinearDynamics",
     "LinearGaussianDynamics",
     "LinearModels",

@@ -19,11 +19,14 @@ class Dynamics(Protocol):
         state_dim: n, the size of x.
         action_dim: m, the size of ũ.
         dt: seconds per control step.
+        torque_limit: the symmetric clip of ũ that `step` applies, shape (m,), or None for
+            a system that does not saturate (model learners fit on the clipped controls).
     """
 
     state_dim: int
     action_dim: int
     dt: float
+    torque_limit: torch.Tensor | None
 
     def step(
         self,
@@ -38,12 +41,22 @@ class Dynamics(Protocol):
             t: the control step index (time-varying systems use it).
             x: states, shape (..., n).
             u: total controls ũ held over the step, shape (..., m).
-            generator: randomness for stochastic systems.
+            generator: the only randomness of a stochastic system (`rollout` passes its
+                own); a deterministic system ignores it.
 
         Returns:
             x_{t+1}, shape (..., n).
         """
         ...
+
+
+@runtime_checkable
+class HasAngles(Protocol):
+    """A system whose first ``angle_dims`` state entries are angles (rad, defined mod 2π),
+    e.g. the joint angles of `NLinkPendulum`; a model learner may encode them as (sin, cos).
+    """
+
+    angle_dims: int
 
 
 def clip_torque(u: torch.Tensor, limit: torch.Tensor | None) -> torch.Tensor:

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import torch
 
+from pireps_torch.describe import SelfDescribing
 from pireps_torch.gaussian import standard_normal
+from pireps_torch.validation import resolve_dtype
 
 
 def _constant_or_per_step(
@@ -57,7 +59,7 @@ def _psd_factor(noise_cov: torch.Tensor) -> torch.Tensor:
     return eigenvectors * eigenvalues.clamp_min(0.0).sqrt()[..., None, :]
 
 
-class LinearGaussianDynamics:
+class LinearGaussianDynamics(SelfDescribing):
     """x_{t+1} = A_t x_t + B_t ũ_t + a_t (+ w_t ~ N(0, Σ_t)), constant or time-varying.
 
     Args:
@@ -67,10 +69,11 @@ class LinearGaussianDynamics:
         noise_cov: process noise covariance Σ_t, positive semi-definite, shape (n, n) or
             (T, n, n); None is a deterministic system.
         dt: seconds per step (only recorded: the matrices are already discrete-time).
-        dtype: floating dtype of every computation.
+        dtype: floating dtype of every computation (a torch.dtype or "float64"/"float32").
         device: device of every computation.
 
     Attributes:
+        torque_limit: None: the system does not saturate ũ.
         horizon: T when any argument is time-varying (step then needs 0 <= t < T), else None.
         A, B, offset, noise_cov: as given, expanded to (T, ...) when horizon is not None.
         noise_factor: S with S Sᵀ = noise_cov (Cholesky, or an eigen square root where the
@@ -85,9 +88,10 @@ class LinearGaussianDynamics:
         offset: torch.Tensor | None = None,
         noise_cov: torch.Tensor | None = None,
         dt: float = 1.0,
-        dtype: torch.dtype = torch.float64,
+        dtype: torch.dtype | str = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
+        dtype = resolve_dtype(dtype) if isinstance(dtype, str) else dtype
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0:
@@ -138,6 +142,7 @@ class LinearGaussianDynamics:
         self.noise_factor: torch.Tensor | None = terms.get("noise_factor")
         self.state_dim = n
         self.action_dim = m
+        self.torque_limit: torch.Tensor | None = None
         self.dt = float(dt)
         self.dtype = dtype
         self.device = device

@@ -34,7 +34,8 @@ from pireps_torch.dynamics.fused import (
     advance,
     two_link_accel,
 )
-from pireps_torch.validation import check_positive_int
+from pireps_torch.describe import SelfDescribing
+from pireps_torch.validation import check_positive_int, resolve_dtype
 
 INTEGRATORS = ("semi_implicit_euler", "rk4", "euler")
 # Eagerly, chains of n >= 3 links use the batched LU solve below this batch size and the
@@ -79,7 +80,7 @@ def _per_link(
     return values
 
 
-class NLinkPendulum:
+class NLinkPendulum(SelfDescribing):
     """A planar chain of n rigid links on a fixed base, actuated at every joint.
 
     Every method is batched over leading dimensions and computes in the constructor's dtype
@@ -100,7 +101,7 @@ class NLinkPendulum:
             (explicit).
         substeps: integration substeps of dt / substeps per control step.
         gravity: g in m/s², acting along −z.
-        dtype: floating dtype of every computation.
+        dtype: floating dtype of every computation (a torch.dtype or "float64"/"float32").
         device: device of every computation.
         compile: run each control step's substep loop through ``torch.compile`` (fused into
             one kernel; pays for batches of thousands and long runs, see docs/performance.md).
@@ -123,11 +124,12 @@ class NLinkPendulum:
         integrator: str = "semi_implicit_euler",
         substeps: int = 10,
         gravity: float = 9.81,
-        dtype: torch.dtype = torch.float64,
+        dtype: torch.dtype | str = torch.float64,
         device: str | torch.device = "cpu",
         compile: bool = False,
     ) -> None:
         check_positive_int("num_links", num_links)
+        dtype = resolve_dtype(dtype) if isinstance(dtype, str) else dtype
         n = num_links
         if (
             isinstance(dt, bool)
@@ -314,6 +316,11 @@ class NLinkPendulum:
         return kinetic + (self._gravity_moment * q.cumsum(-1).cos()).sum(-1)
 
     # ----------------------------------------------------------------------------- stepping
+
+    @property
+    def angle_dims(self) -> int:
+        """The leading state entries that are angles: the n joint angles q."""
+        return self.num_links
 
     def saturate(self, u: torch.Tensor) -> torch.Tensor:
         """sat(ũ) = clip(ũ, −torque_limit, torque_limit), the identity without a limit.

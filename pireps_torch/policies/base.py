@@ -1,10 +1,10 @@
-"""The `Policy` protocol shared by every policy family.
+"""The `Policy` protocol shared by every policy family, and the optional capabilities.
 
 A policy is time-indexed: one object covers t = 0 … T−1. It commands u_t ~ π_t(·|x_t); the
 system adds the control noise ε_t ~ N(0, Σ_ε), so what acts is ũ_t = u_t + ε_t and every
 density the algorithms need is that of the *total* control, π̃_t(ũ|x) (ALGORITHM.md §1).
 
-The families (``pireps_torch.policies``):
+The families (``pireps_torch.policies``), all on the shared `GaussianPolicy` base:
 
 - `LinearGaussianPolicy`: N(k_t + K_t x, Σ_t), one gain per step, fitted in closed form.
 - `MLPPolicy`: N(μ_θ(x, t), Σ_t), one network of the state and a time encoding shared by
@@ -12,10 +12,17 @@ The families (``pireps_torch.policies``):
 - `MixturePolicy`: per step a mixture of K linear-Gaussian experts with Gaussian gates in x
   (a joint Gaussian mixture over (x, ũ) conditioned on x), fitted by weighted EM.
 
-Writing a new family: subclass ``torch.nn.Module``, take keyword-only constructor arguments
+Some algorithm options need more than `Policy`: an exploration covariance they act on
+(`HasExplorationCovariance`), all steps' means at once (`HasStepMeans`), or a switch for the
+feedback gains (`HasFeedbackGains`). `pireps_torch.compatibility.check_compatible` checks
+them once, when task, policy and algorithm are put together (`require_capability`).
+
+Writing a new family: subclass `GaussianPolicy` (or ``torch.nn.Module`` and
+`pireps_torch.describe.SelfDescribing`), take keyword-only constructor arguments
 ``horizon, state_dim, action_dim, …, dtype, device`` whose values are plain (numbers,
-strings, lists), so that a checkpoint can rebuild it (`pireps_torch.checkpoint.load_policy`)
-and a ``conf/policy/<name>.yaml`` can name them; keep every fitted quantity in parameters or
+strings, lists), so that a checkpoint can rebuild it (`pireps_torch.checkpoint.load_policy`,
+which needs the class allowed: ``allowed=[MyPolicy]`` or `register_policy`) and a
+``conf/policy/<name>.yaml`` can name them; keep every fitted quantity in parameters or
 buffers (``state_dict`` is the whole policy; register a floating tensor first, the
 checkpoint takes dtype and device from the first entry); draw randomness only from an
 explicit generator or a ``seed`` argument (`fit_generator`).
@@ -26,6 +33,8 @@ from __future__ import annotations
 from typing import Any, Protocol, runtime_checkable
 
 import torch
+
+from pireps_torch.validation import ConfigError, protocol_members
 
 
 @runtime_checkable
@@ -53,6 +62,10 @@ class Policy(Protocol):
 
     def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The controller a user runs: the deterministic command `mean`, (..., m).
+
+        The command is not saturated: the task's dynamics clips what acts to its torque
+        limit (ALGORITHM.md §1). On a system of your own apply the same limit with
+        ``task.saturate(policy.act(t, x))``.
 
         Example:
             >>> x = task.initial_state(1)
@@ -123,6 +136,86 @@ class Policy(Protocol):
     def load_state_dict(self, state_dict: dict[str, Any], strict: bool = True) -> Any:
         """The inverse of `state_dict`: save → load gives identical actions."""
         ...
+
+    def constructor_arguments(self) -> dict[str, Any]:
+        """The keyword arguments that construct the policy again, as plain values
+        (`pireps_torch.describe.SelfDescribing` provides it)."""
+        ...
+
+
+@runtime_checkable
+class HasExplorationCovariance(Protocol):
+    """A policy with one Gaussian exploration covariance per step, which algorithms refit.
+
+    Attributes:
+        cov: Σ_t, shape (T, m, m) (exploration only, the control noise excluded); options
+            such as PI-REPS's ``entropy_loss_bound`` change it in place.
+    """
+
+    cov: torch.Tensor
+
+    def fit_exploration(self, total_cov: torch.Tensor, noise_cov: torch.Tensor) -> None:
+        """Σ_t = total_cov_t − Σ_ε projected onto {Σ ⪰ min_std² I}, in place.
+
+        Shapes: total_cov like ``cov``, noise_cov (m, m).
+        """
+        ...
+
+
+@runtime_checkable
+class HasStepMeans(Protocol):
+    """A policy that gives the mean commands of all steps in one call."""
+
+    def means(self, x: torch.Tensor) -> torch.Tensor:
+        """μ_t(x_t) for t = 0 … T−1, x (T, ..., n) → (T, ..., m)."""
+        ...
+
+
+@runtime_checkable
+class HasFeedbackGains(Protocol):
+    """A policy whose state feedback can be switched off (K_t ≡ 0: open-loop controls).
+
+    Attributes:
+        feedback: whether the fit estimates feedback gains.
+    """
+
+    feedback: bool
+
+
+CAPABILITIES: dict[type, str] = {
+    HasExplorationCovariance: "an exploration covariance `cov` (T, m, m) and `fit_exploration`",
+    HasStepMeans: "`means(x)`, all steps' mean commands at once",
+    HasFeedbackGains: "a `feedback` switch",
+}
+
+
+def missing_capability(policy: object, capability: type) -> str | None:
+    """What ``policy`` lacks of ``capability`` (one of `CAPABILITIES`), or None."""
+    if not isinstance(policy, capability):
+        absent = [name for name in protocol_members(capability) if not hasattr(policy, name)]
+        return f"it has no {', '.join(absent)}" if absent else "its members do not fit"
+    if capability is HasExplorationCovariance:
+        cov = policy.cov
+        if not torch.is_tensor(cov) or cov.ndim != 3:
+            shape = tuple(cov.shape) if torch.is_tensor(cov) else type(cov).__name__
+            return f"its `cov` is {shape}, not one (m, m) matrix per step (T, m, m)"
+    return None
+
+
+def require_capability(policy: object, capability: type, *, option: str) -> None:
+    """Raise `ConfigError` unless ``policy`` has ``capability``, naming ``option`` and what lacks.
+
+    Raises:
+        ConfigError: e.g. "algorithm.entropy_loss_bound needs a policy with an exploration
+            covariance … (HasExplorationCovariance); MixturePolicy: its `cov` is …".
+    """
+    problem = missing_capability(policy, capability)
+    if problem is not None:
+        raise ConfigError(
+            f"{option} needs a policy with {CAPABILITIES[capability]} ({capability.__name__}, "
+            f"e.g. LinearGaussianPolicy); {type(policy).__name__} does not fit: {problem}"
+        )
+
 
 
 def fit_generator(seed: int, fit_index: int, device: torch.device | str = "cpu") -> torch.Generator:

@@ -3,19 +3,12 @@
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from pireps_torch.gaussian import (
-    log_density,
-    project_psd,
-    standard_normal,
-    weighted_least_squares,
-    weighted_scatter,
-)
-from pireps_torch.validation import check_positive, check_positive_int, resolve_dtype
+from pireps_torch.gaussian import log_density, weighted_least_squares, weighted_scatter
+from pireps_torch.policies.gaussian import GaussianPolicy
 
 
-class LinearGaussianPolicy(nn.Module):
+class LinearGaussianPolicy(GaussianPolicy):
     """A time-varying linear feedback law with Gaussian exploration.
 
     The total control that acts on the system is ũ = u + ε, so its density is
@@ -48,38 +41,19 @@ class LinearGaussianPolicy(nn.Module):
         dtype: torch.dtype | str = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
-        super().__init__()
-        check_positive_int("horizon", horizon)
-        check_positive_int("state_dim", state_dim)
-        check_positive_int("action_dim", action_dim)
-        check_positive("init_std", init_std)
-        check_positive("min_std", min_std)
+        super().__init__(
+            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
+            min_std=min_std, dtype=dtype, device=device,
+        )
         if ridge < 0:
             raise ValueError(f"ridge must be >= 0, got {ridge}")
-        self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
-        self.min_std, self.ridge, self.feedback = float(min_std), float(ridge), bool(feedback)
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
-        self.register_buffer("offset", torch.zeros(horizon, action_dim, **kw))
-        self.register_buffer("gain", torch.zeros(horizon, action_dim, state_dim, **kw))
-        eye = torch.eye(action_dim, **kw)
-        self.register_buffer("cov", (init_std**2 * eye).expand(horizon, -1, -1).clone())
+        self.ridge, self.feedback = float(ridge), bool(feedback)
+        self.register_buffer("offset", torch.zeros(horizon, action_dim, **self._kw))
+        self.register_buffer("gain", torch.zeros(horizon, action_dim, state_dim, **self._kw))
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """k_t + K_t x, shape (..., m) for x of shape (..., n)."""
         return self.offset[t] + x @ self.gain[t].T
-
-    def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        """The mean command: the learned controller without exploration, (..., m)."""
-        return self.mean(t, x)
-
-    def sample(
-        self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
-        """u ~ N(k_t + K_t x, Σ_t), shape (..., m)."""
-        xi = standard_normal(
-            x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
-        )
-        return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T
 
     def means(self, x: torch.Tensor) -> torch.Tensor:
         """μ_t(x_t) for all steps, x (T, ..., n) → (T, ..., m)."""
@@ -98,11 +72,6 @@ class LinearGaussianPolicy(nn.Module):
         # ũ − (k_t + K_t x) in one batched multiply-add over t
         residual = (flat_u - self.offset[:, None, :]).baddbmm_(flat_x, self.gain.mT, alpha=-1.0)
         return log_density(residual.reshape(u_total.shape), scale_tril)
-
-    @property
-    def exploration_std(self) -> torch.Tensor:
-        """sqrt of the diagonal of Σ_t, shape (T, m)."""
-        return torch.diagonal(self.cov, dim1=-2, dim2=-1).sqrt()
 
     @torch.no_grad()
     def fit(
@@ -132,5 +101,5 @@ class LinearGaussianPolicy(nn.Module):
             residual = u_total - mean[:, None, :]
             total_cov = weighted_scatter(residual, w)
             self.offset.copy_(mean)
-        self.cov.copy_(project_psd(total_cov - noise_cov, self.min_std**2))
+        self.fit_exploration(total_cov, noise_cov)
         return {"exploration_std": float(self.exploration_std.mean())}

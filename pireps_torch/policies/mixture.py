@@ -32,19 +32,18 @@ from pireps_torch.gaussian import (
     weighted_scatter,
 )
 from pireps_torch.policies.base import fit_generator
+from pireps_torch.policies.gaussian import GaussianPolicy
 from pireps_torch.validation import (
     check_choice,
     check_int_at_least,
     check_non_negative,
-    check_positive,
     check_positive_int,
-    resolve_dtype,
 )
 
 DETERMINISTIC_ACTIONS = ("expert", "mean")
 
 
-class MixturePolicy(nn.Module):
+class MixturePolicy(GaussianPolicy):
     """A time-varying mixture of K linear-Gaussian experts with Gaussian gates.
 
     Args:
@@ -91,25 +90,23 @@ class MixturePolicy(nn.Module):
         dtype: torch.dtype | str = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
-        super().__init__()
-        for name, value in (("horizon", horizon), ("state_dim", state_dim), ("action_dim", action_dim),
-                            ("num_components", num_components), ("em_iterations", em_iterations)):
+        for name, value in (("num_components", num_components), ("em_iterations", em_iterations)):
             check_positive_int(name, value)
-        check_positive("init_std", init_std)
-        check_positive("min_std", min_std)
+        super().__init__(
+            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
+            min_std=min_std, dtype=dtype, device=device, cov_shape=(horizon, num_components),
+        )
         check_non_negative("ridge", ridge)
         check_non_negative("min_component_weight", min_component_weight)
         if min_component_weight * num_components >= 1:
             raise ValueError(f"min_component_weight must be < 1/num_components, got {min_component_weight}")
         check_choice("deterministic_action", deterministic_action, DETERMINISTIC_ACTIONS)
         check_int_at_least("seed", seed, 0)
-        self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
-        self.num_components, self.min_std, self.em_iterations = num_components, float(min_std), em_iterations
+        self.num_components, self.em_iterations = num_components, em_iterations
         self.ridge, self.min_component_weight = float(ridge), float(min_component_weight)
         self.deterministic_action, self.warm_start, self.seed = deterministic_action, bool(warm_start), seed
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        kw = self._kw
         T, K, n, m = horizon, num_components, state_dim, action_dim
-        self.register_buffer("cov", (init_std**2 * torch.eye(m, **kw)).expand(T, K, m, m).clone())
         self.register_buffer("offset", torch.zeros(T, K, m, **kw))
         self.register_buffer("gain", torch.zeros(T, K, m, n, **kw))
         self.register_buffer("log_weight", torch.full((T, K), -math.log(K), **kw))
@@ -149,10 +146,6 @@ class MixturePolicy(nn.Module):
         else:
             out = (log_g.exp()[..., None] * experts).sum(0)
         return out.reshape(x.shape[:-1] + (self.action_dim,))
-
-    def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        """The learned controller without exploration (the deterministic command), (..., m)."""
-        return self.mean(t, x)
 
     def sample(
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
@@ -271,7 +264,7 @@ class MixturePolicy(nn.Module):
         self.state_cov.copy_(project_psd(scatter, 0.0) + 1e-12 * scale[..., None, None] * eye_n)
         self.offset.copy_(coef[..., 0].reshape(T, K, m))
         self.gain.copy_(coef[..., 1:].reshape(T, K, m, n))
-        self.cov.copy_(project_psd(total.reshape(T, K, m, m) - noise_cov, self.min_std**2))
+        self.fit_exploration(total.reshape(T, K, m, m), noise_cov)
 
     def _kmeans_plus_plus(self, x, u, w, generator) -> torch.Tensor:
         """Hard responsibilities (T, K, N) from weighted k-means++ seeds in standardised (x, ũ).

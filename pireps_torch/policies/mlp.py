@@ -17,22 +17,22 @@ import math
 import torch
 from torch import nn
 
-from pireps_torch.gaussian import log_density, project_psd, standard_normal, weighted_scatter
+from pireps_torch.gaussian import log_density, weighted_scatter
 from pireps_torch.policies.base import fit_generator
+from pireps_torch.policies.gaussian import GaussianPolicy
 from pireps_torch.validation import (
     check_choice,
     check_int_at_least,
     check_non_negative,
     check_positive,
     check_positive_int,
-    resolve_dtype,
 )
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "elu": nn.ELU, "silu": nn.SiLU}
 EXPLORATIONS = ("per_step", "shared")
 
 
-class MLPPolicy(nn.Module):
+class MLPPolicy(GaussianPolicy):
     """A Gaussian policy whose mean is a small network of the state and a time encoding.
 
     The network sees the standardised state and the Fourier features of τ = t/(T−1),
@@ -87,9 +87,11 @@ class MLPPolicy(nn.Module):
         dtype: torch.dtype | str = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
-        super().__init__()
-        for name, value in (("horizon", horizon), ("state_dim", state_dim), ("action_dim", action_dim),
-                            ("epochs", epochs), ("patience", patience)):
+        super().__init__(
+            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
+            min_std=min_std, dtype=dtype, device=device,
+        )
+        for name, value in (("epochs", epochs), ("patience", patience)):
             check_positive_int(name, value)
         hidden = tuple(int(h) for h in hidden_sizes)
         for h in hidden:
@@ -99,18 +101,15 @@ class MLPPolicy(nn.Module):
         check_int_at_least("time_features", time_features, 0)
         check_int_at_least("batch_size", batch_size, 0)
         check_int_at_least("seed", seed, 0)
-        check_positive("init_std", init_std)
-        check_positive("min_std", min_std)
         check_positive("learning_rate", learning_rate)
         check_non_negative("weight_decay", weight_decay)
         if not 0.0 <= validation_fraction < 1.0:
             raise ValueError(f"validation_fraction must be in [0, 1), got {validation_fraction!r}")
-        self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
         self.time_features, self.exploration = time_features, exploration
-        self.min_std, self.epochs, self.batch_size = float(min_std), epochs, batch_size
+        self.epochs, self.batch_size = epochs, batch_size
         self.learning_rate, self.weight_decay = float(learning_rate), float(weight_decay)
         self.validation_fraction, self.patience, self.seed = float(validation_fraction), patience, seed
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        kw = self._kw
         sizes = (state_dim + 1 + 2 * time_features, *hidden, action_dim)
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(itertools.pairwise(sizes)):
@@ -119,7 +118,6 @@ class MLPPolicy(nn.Module):
                 layers.append(ACTIVATIONS[activation]())
         self.net = nn.Sequential(*layers)
         self._init_weights(torch.Generator(device=kw["device"]).manual_seed(seed))
-        self.register_buffer("cov", (init_std**2 * torch.eye(action_dim, **kw)).expand(horizon, -1, -1).clone())
         self.register_buffer("state_shift", torch.zeros(state_dim, **kw))
         self.register_buffer("state_scale", torch.ones(state_dim, **kw))
         self.register_buffer("action_shift", torch.zeros(action_dim, **kw))
@@ -157,23 +155,10 @@ class MLPPolicy(nn.Module):
         with torch.no_grad():
             return self._forward(torch.tensor(t, device=x.device), x)
 
-    def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        """The mean command: the learned controller without exploration, (..., m)."""
-        return self.mean(t, x)
-
     def means(self, x: torch.Tensor) -> torch.Tensor:
         """μ_θ(x_t, t) for all steps in one pass, x (T, ..., n) → (T, ..., m)."""
         t = torch.arange(x.shape[0], device=x.device).reshape((-1,) + (1,) * (x.ndim - 2))
         return self._forward(t, x)
-
-    def sample(
-        self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
-    ) -> torch.Tensor:
-        """u ~ N(μ_θ(x, t), Σ_t), shape (..., m)."""
-        xi = standard_normal(
-            x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
-        )
-        return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T
 
     def log_prob(
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
@@ -181,11 +166,6 @@ class MLPPolicy(nn.Module):
         """log N(ũ_t; μ_θ(x_t, t), Σ_t + Σ_ε), x (T, ..., n), ũ (T, ..., m) → (T, ...)."""
         with torch.no_grad():
             return log_density(u_total - self.means(x), torch.linalg.cholesky(self.cov + noise_cov))
-
-    @property
-    def exploration_std(self) -> torch.Tensor:
-        """sqrt of the diagonal of Σ_t, shape (T, m)."""
-        return torch.diagonal(self.cov, dim1=-2, dim2=-1).sqrt()
 
     # ---------------------------------------------------------------- the fit
     @torch.no_grad()
@@ -265,7 +245,7 @@ class MLPPolicy(nn.Module):
             total = weighted_scatter(residual, w)  # Cov_w, (T, m, m)
             if self.exploration == "shared":
                 total = total.mean(0, keepdim=True).expand_as(total)
-            self.cov.copy_(project_psd(total - noise_cov, self.min_std**2))
+            self.fit_exploration(total, noise_cov)
             loss = float(self._loss(*data))
             self.fit_count += 1
         return {"exploration_std": float(self.exploration_std.mean()), "fit_loss": loss, "fit_epochs": float(epochs)}

@@ -7,10 +7,12 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import torch
 
 from pireps_torch.dynamics import Dynamics
+from pireps_torch.dynamics.base import clip_torque
 from pireps_torch.validation import resolve_dtype
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
+
 
 def control_noise_cov(noise_std: float, dt: float, action_dim: int, **kw) -> torch.Tensor:
     """Σ_ε = Σ_u / dt with Σ_u = σ_w² I (ALGORITHM.md §1), shape (m, m)."""
@@ -28,7 +30,12 @@ class Task(Protocol):
         noise_cov: Σ_ε, covariance of the per-step control noise, shape (m, m).
         clip_command: if True the command u is saturated *before* the noise is added and the
             dynamics does not clip (the authors' toolbox); densities are then approximate.
-        torque_limit: the symmetric command limit used when ``clip_command`` (else None).
+        torque_limit: the symmetric command limit used when ``clip_command`` (else None;
+            the dynamics' own ``torque_limit`` then clips the total control ũ).
+
+    The library reads these attributes and calls these methods, nothing else; tasks
+    from ``pireps_torch.tasks`` also state their constructor arguments
+    (`pireps_torch.describe`), which a checkpoint records.
     """
 
     dynamics: Dynamics
@@ -55,3 +62,20 @@ class Task(Protocol):
     def metrics(self, trajectories: Trajectories) -> dict[str, float]:
         """Task-specific evaluation figures of a batch of rollouts (e.g. balance error)."""
         ...
+
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """A command as the system applies it: clipped to ±torque_limit where the task has
+        one (`saturate_command`), (..., m) → (..., m).
+
+        A policy's ``act`` returns the unsaturated command; run it on a robot of your own as
+        ``task.saturate(policy.act(t, x))`` to apply the same limit as the simulation.
+        """
+        ...
+
+
+def saturate_command(task: Task, u: torch.Tensor) -> torch.Tensor:
+    """``u`` clipped to the limit the task applies: ``task.torque_limit`` when
+    ``clip_command``, else the dynamics' ``torque_limit`` (None: unchanged); (..., m) → (..., m).
+    """
+    limit = task.torque_limit if task.clip_command else task.dynamics.torque_limit
+    return clip_torque(u, limit)

@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import NLinkPendulum
-from pireps_torch.tasks.base import control_noise_cov, resolve_dtype
+from pireps_torch.describe import SelfDescribing
+from pireps_torch.tasks.base import control_noise_cov, resolve_dtype, saturate_command
 from pireps_torch.validation import (
     check_choice,
     check_int_at_least,
@@ -23,7 +24,7 @@ if TYPE_CHECKING:
 INERTIAS = ("rod", "toolbox")
 
 
-class SwingUpTask:
+class SwingUpTask(SelfDescribing):
     """Swing an n-link pendulum up from hanging down and balance it upright.
 
     Reward −(w_q qᵀq + w_q̇ q̇ᵀq̇) on the last ``reward_steps`` states (no angle wrapping);
@@ -32,7 +33,7 @@ class SwingUpTask:
     the share of rollouts whose RMS is below ``success_threshold``.
 
     Args:
-        num_links: n ≥ 1.
+        num_links: n ≥ 1 (2: the paper's double link; every default is that task's).
         dt: control step (s).
         horizon: T control steps.
         torque_limit: |u_i| limit (N·m).
@@ -57,7 +58,7 @@ class SwingUpTask:
     def __init__(
         self,
         *,
-        num_links: int,
+        num_links: int = 2,
         dt: float = 0.066,
         horizon: int = 70,
         torque_limit: float = 10.0,
@@ -127,6 +128,10 @@ class SwingUpTask:
     @property
     def action_dim(self) -> int:
         return self.num_links
+
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """The command as the system applies it (`saturate_command`), (..., m) → (..., m)."""
+        return saturate_command(self, u)
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Hanging down with a small uniform spread, shape (N, 2n)."""
