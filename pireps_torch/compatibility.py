@@ -45,7 +45,9 @@ def check_compatible(*, task: Task, policy: Policy, algorithm: Algorithm) -> Non
     algorithm.check_task(task)
     algorithm.check_policy(policy)
     probe = task.initial_state(2, torch.Generator(task.noise_cov.device).manual_seed(0))
-    tensors = [t for t in policy.state_dict().values() if torch.is_tensor(t) and t.is_floating_point()]
+    tensors = [
+        t for t in policy.state_dict().values() if torch.is_tensor(t) and t.is_floating_point()
+    ]
     if tensors and (tensors[0].dtype, tensors[0].device) != (probe.dtype, probe.device):
         raise ConfigError(
             f"the policy is {tensors[0].dtype} on {tensors[0].device} but the task is {probe.dtype} "

@@ -63,7 +63,9 @@ def plain(value: Any, where: str = "value") -> Any:
         return value.detach().cpu().tolist()
     if isinstance(value, Mapping):
         return {str(k): plain(v, f"{where}[{k!r}]") for k, v in value.items()}
-    if isinstance(value, Sequence) and not isinstance(value, (bytes, bytearray)):  # also a ListConfig
+    if isinstance(value, Sequence) and not isinstance(
+        value, (bytes, bytearray)
+    ):  # also a ListConfig
         return [plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
     raise DescriptionError(
         f"{where} is a {type(value).__module__}.{type(value).__qualname__}, which has no plain "
@@ -134,10 +136,17 @@ def builtin_classes() -> dict[str, type]:
     from pireps_torch import algorithms, dynamics, policies, tasks
 
     classes = [
-        policies.LinearGaussianPolicy, policies.MLPPolicy, policies.MixturePolicy,
-        tasks.SwingUpTask, tasks.LinearQuadraticTask, tasks.ObstacleTask,
-        dynamics.NLinkPendulum, dynamics.LinearGaussianDynamics,
-        algorithms.PIREPS, algorithms.PI2, algorithms.PIREPSModelBased,
+        policies.LinearGaussianPolicy,
+        policies.MLPPolicy,
+        policies.MixturePolicy,
+        tasks.SwingUpTask,
+        tasks.LinearQuadraticTask,
+        tasks.ObstacleTask,
+        dynamics.NLinkPendulum,
+        dynamics.LinearGaussianDynamics,
+        algorithms.PIREPS,
+        algorithms.PI2,
+        algorithms.PIREPSModelBased,
     ]
     return {class_path(cls): cls for cls in classes}
 
@@ -160,7 +169,9 @@ def resolve_class(name: Any, *, allowed: Iterable[type] = (), where: str = "desc
     )
 
 
-def rebuild(description: Mapping[str, Any], *, allowed: Iterable[type] = (), **overrides: Any) -> Any:
+def rebuild(
+    description: Mapping[str, Any], *, allowed: Iterable[type] = (), **overrides: Any
+) -> Any:
     """The object `describe` described: its class called with its keyword arguments.
 
     Args:
@@ -169,6 +180,8 @@ def rebuild(description: Mapping[str, Any], *, allowed: Iterable[type] = (), **o
         overrides: keyword arguments that replace the stored ones (e.g. ``device``).
     """
     if not isinstance(description, Mapping) or not {"class", "kwargs"} <= set(description):
-        raise DescriptionError(f"a description is {{'class': …, 'kwargs': {{…}}}}, got {description!r}")
+        raise DescriptionError(
+            f"a description is {{'class': …, 'kwargs': {{…}}}}, got {description!r}"
+        )
     cls = resolve_class(description["class"], allowed=allowed)
     return cls(**{**dict(description["kwargs"]), **overrides})

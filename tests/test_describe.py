@@ -36,14 +36,23 @@ def _small_task() -> LinearQuadraticTask:
 
 
 SHIPPED = {
-    "swing_up": lambda: SwingUpTask(num_links=3, horizon=9, reward_steps=4, clip_command=True, dtype="float32"),
+    "swing_up": lambda: SwingUpTask(
+        num_links=3, horizon=9, reward_steps=4, clip_command=True, dtype="float32"
+    ),
     "linear_quadratic": _small_task,
     "obstacle": lambda: ObstacleTask(horizon=8, goal_steps=2),
-    "n_link": lambda: NLinkPendulum(num_links=2, dt=0.05, torque_limit=[3.0, 4.0], link_masses=[1.0, 2.0]),
-    "linear_dynamics": lambda: LinearGaussianDynamics(
-        A=torch.eye(2, dtype=F64), B=torch.ones(2, 1, dtype=F64), noise_cov=0.1 * torch.eye(2), dt=0.1
+    "n_link": lambda: NLinkPendulum(
+        num_links=2, dt=0.05, torque_limit=[3.0, 4.0], link_masses=[1.0, 2.0]
     ),
-    "linear_gaussian": lambda: LinearGaussianPolicy(horizon=6, state_dim=2, action_dim=1, init_std=0.5),
+    "linear_dynamics": lambda: LinearGaussianDynamics(
+        A=torch.eye(2, dtype=F64),
+        B=torch.ones(2, 1, dtype=F64),
+        noise_cov=0.1 * torch.eye(2),
+        dt=0.1,
+    ),
+    "linear_gaussian": lambda: LinearGaussianPolicy(
+        horizon=6, state_dim=2, action_dim=1, init_std=0.5
+    ),
     "mlp": lambda: MLPPolicy(horizon=6, state_dim=2, action_dim=1, hidden_sizes=(8, 4), seed=3),
     "mixture": lambda: MixturePolicy(horizon=6, state_dim=2, action_dim=1, num_components=3),
     "pireps": lambda: PIREPS(num_samples=40, kl_bound=0.5, entropy_loss_bound=0.1),
@@ -69,8 +78,9 @@ def test_every_shipped_component_describes_itself_and_rebuilds(name):
 def test_rebuilt_task_and_policy_behave_identically():
     task = SHIPPED["swing_up"]()
     again = rebuild(describe(task))
-    torch.testing.assert_close(again.initial_state(4, _generator(1)), task.initial_state(4, _generator(1)),
-                               rtol=0, atol=0)
+    torch.testing.assert_close(
+        again.initial_state(4, _generator(1)), task.initial_state(4, _generator(1)), rtol=0, atol=0
+    )
     policy = LinearGaussianPolicy.for_task(task)
     a = rollout(task, policy, 5, generator=_generator(2))
     b = rollout(again, policy, 5, generator=_generator(2))
@@ -93,7 +103,10 @@ def test_a_copy_keeps_its_description_and_a_non_plain_argument_is_named():
 
 def test_rebuild_refuses_a_class_it_was_not_given():
     description = {"class": "os.system", "kwargs": {}}
-    with pytest.raises(DescriptionError, match=r"'os.system' is not one of the built-in classes.*allowed=\[system\]"):
+    with pytest.raises(
+        DescriptionError,
+        match=r"'os.system' is not one of the built-in classes.*allowed=\[system\]",
+    ):
         rebuild(description)
 
 
@@ -129,7 +142,9 @@ def test_task_saturate_applies_the_limit_the_simulation_applies():
         task = SwingUpTask(clip_command=clip_command)
         assert torch.equal(task.saturate(u), expected)
     x = torch.zeros(2, 4, dtype=F64)
-    assert torch.equal(SwingUpTask().dynamics.step(0, x, u), SwingUpTask().dynamics.step(0, x, expected))
+    assert torch.equal(
+        SwingUpTask().dynamics.step(0, x, u), SwingUpTask().dynamics.step(0, x, expected)
+    )
     assert torch.equal(_small_task().saturate(u[:, :1] * 100), u[:, :1] * 100)  # no limit
 
 
@@ -138,7 +153,9 @@ def test_task_saturate_applies_the_limit_the_simulation_applies():
 
 def test_rollout_passes_its_generator_to_a_noisy_dynamics():
     task = _small_task()
-    task.dynamics = LinearGaussianDynamics(A=task.A, B=task.B, noise_cov=0.01 * torch.eye(2, dtype=F64), dt=0.1)
+    task.dynamics = LinearGaussianDynamics(
+        A=task.A, B=task.B, noise_cov=0.01 * torch.eye(2, dtype=F64), dt=0.1
+    )
     policy = LinearGaussianPolicy.for_task(task)
     torch.manual_seed(123)
     global_state = torch.get_rng_state()
@@ -176,12 +193,21 @@ def test_trainer_checkpoint_reloads_into_the_same_policy(tmp_path):
     task = _small_task()
     policy = MLPPolicy.for_task(task, hidden_sizes=[8], epochs=2, batch_size=0, seed=2)
     trainer = Trainer(
-        task=task, policy=policy, algorithm=PIREPS(num_samples=24), output_dir=tmp_path,
-        iterations=2, eval_every=2, eval_samples=8, checkpoint_every=2,
+        task=task,
+        policy=policy,
+        algorithm=PIREPS(num_samples=24),
+        output_dir=tmp_path,
+        iterations=2,
+        eval_every=2,
+        eval_samples=8,
+        checkpoint_every=2,
     )
     trainer.run()
     loaded = load_policy(tmp_path)
-    assert type(loaded) is MLPPolicy and loaded.constructor_arguments() == policy.constructor_arguments()
+    assert (
+        type(loaded) is MLPPolicy
+        and loaded.constructor_arguments() == policy.constructor_arguments()
+    )
     x = task.initial_state(7, _generator(9))
     for t in range(task.horizon):
         assert torch.equal(loaded.act(t, x), policy.act(t, x))
@@ -195,7 +221,9 @@ def test_a_users_policy_round_trips_when_allowed_and_is_refused_when_not(tmp_pat
     name = f"{__name__}.ClippedLG"
     with pytest.raises(CheckpointError, match=rf"'{name}' is not allowed") as refused:
         load_policy(tmp_path)
-    assert "allowed=[ClippedLG]" in str(refused.value) and "register_policy(ClippedLG)" in str(refused.value)
+    assert "allowed=[ClippedLG]" in str(refused.value) and "register_policy(ClippedLG)" in str(
+        refused.value
+    )
     x = task.initial_state(5, _generator(3))
     loaded = load_policy(tmp_path, allowed=[ClippedLG])
     assert type(loaded) is ClippedLG and loaded.clip == 0.3
@@ -211,10 +239,18 @@ def test_a_checkpoint_written_with_config_kwargs_still_loads(tmp_path):
     # arguments without dtype and device, which come from the tensors
     policy = _trained(LinearGaussianPolicy.for_task(_small_task(), min_std=0.01), _small_task())
     payload = {
-        "format": checkpoint.FORMAT, "iteration": 2,
+        "format": checkpoint.FORMAT,
+        "iteration": 2,
         "policy_class": "pireps_torch.policies.linear_gaussian.LinearGaussianPolicy",
-        "policy_kwargs": {"init_std": 1.0, "min_std": 0.01, "ridge": 1e-8, "feedback": True,
-                          "horizon": 6, "state_dim": 2, "action_dim": 1},
+        "policy_kwargs": {
+            "init_std": 1.0,
+            "min_std": 0.01,
+            "ridge": 1e-8,
+            "feedback": True,
+            "horizon": 6,
+            "state_dim": 2,
+            "action_dim": 1,
+        },
         "policy_state": policy.state_dict(),
     }
     torch.save(payload, tmp_path / "checkpoint.pt")
@@ -252,15 +288,26 @@ class _FitOnly(torch.nn.Module):
 @pytest.mark.parametrize(
     ("algorithm", "policy", "match"),
     [
-        (PIREPS(entropy_loss_bound=0.1), _FitOnly,
-         r"algorithm.entropy_loss_bound needs .*HasExplorationCovariance.*_FitOnly does not fit: it has no cov, fit_exploration"),
-        (PIREPS(time_pooling=1, pool_covariance=False),
-         lambda: MixturePolicy(horizon=6, state_dim=2, action_dim=1),
-         r"algorithm.pool_covariance=false needs .*MixturePolicy does not fit: its `cov` is \(6, 2, 1, 1\)"),
-        (PI2(open_loop=True), lambda: MLPPolicy(horizon=6, state_dim=2, action_dim=1),
-         r"algorithm.open_loop needs a policy with a `feedback` switch .*MLPPolicy does not fit: it has no feedback"),
-        (PI2(open_loop=True), lambda: LinearGaussianPolicy(horizon=6, state_dim=2, action_dim=1),
-         "policy=linear_gaussian_open_loop"),
+        (
+            PIREPS(entropy_loss_bound=0.1),
+            _FitOnly,
+            r"algorithm.entropy_loss_bound needs .*HasExplorationCovariance.*_FitOnly does not fit: it has no cov, fit_exploration",
+        ),
+        (
+            PIREPS(time_pooling=1, pool_covariance=False),
+            lambda: MixturePolicy(horizon=6, state_dim=2, action_dim=1),
+            r"algorithm.pool_covariance=false needs .*MixturePolicy does not fit: its `cov` is \(6, 2, 1, 1\)",
+        ),
+        (
+            PI2(open_loop=True),
+            lambda: MLPPolicy(horizon=6, state_dim=2, action_dim=1),
+            r"algorithm.open_loop needs a policy with a `feedback` switch .*MLPPolicy does not fit: it has no feedback",
+        ),
+        (
+            PI2(open_loop=True),
+            lambda: LinearGaussianPolicy(horizon=6, state_dim=2, action_dim=1),
+            "policy=linear_gaussian_open_loop",
+        ),
     ],
 )
 def test_a_missing_capability_is_refused_at_assembly(algorithm, policy, match):
@@ -279,12 +326,16 @@ def test_a_part_lacking_protocol_members_is_named():
             return state, {}
 
     task, policy = _small_task(), LinearGaussianPolicy.for_task(_small_task())
-    with pytest.raises(ConfigError, match=r"algorithm: .*HalfAlgorithm lacks check_policy, check_task, rollouts_at"):
+    with pytest.raises(
+        ConfigError, match=r"algorithm: .*HalfAlgorithm lacks check_policy, check_task, rollouts_at"
+    ):
         check_compatible(task=task, policy=policy, algorithm=HalfAlgorithm())
 
     class Whole(pt.algorithms.AlgorithmDefaults, HalfAlgorithm):
         pass
 
     check_compatible(task=task, policy=policy, algorithm=Whole())  # the defaults complete it
-    with pytest.raises(ConfigError, match=r"task: builtins.object lacks action_dim, clip_command, dynamics"):
+    with pytest.raises(
+        ConfigError, match=r"task: builtins.object lacks action_dim, clip_command, dynamics"
+    ):
         check_compatible(task=object(), policy=policy, algorithm=Whole())

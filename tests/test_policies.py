@@ -69,12 +69,10 @@ def test_checkpoint_round_trip_gives_identical_actions(family, tmp_path):
     x, u, w = _random_data(seed=2)
     policy = FAMILIES[family]()
     policy.fit(x, u, w, NOISE)
-    kwargs = {"horizon": T, "state_dim": n, "action_dim": m}
-    if family == "mlp":
-        kwargs.update(hidden_sizes=[16, 16], epochs=20, batch_size=1024)
-    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, policy_kwargs=kwargs, iteration=1)
+    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, iteration=1)
     loaded = load_policy(tmp_path)
     assert type(loaded) is type(policy)
+    assert loaded.constructor_arguments() == policy.constructor_arguments()
     for t in range(T):
         assert torch.equal(loaded.act(t, x[t]), policy.act(t, x[t]))
     assert torch.equal(loaded.log_prob(x, u, NOISE), policy.log_prob(x, u, NOISE))
@@ -256,9 +254,9 @@ def test_policy_configs_build_and_rebuild_from_plain_kwargs(name, cls, tmp_path)
         cfg = compose(config_name="config", overrides=[f"policy={name}", "seed=4"])
     parts = build(cfg)
     assert type(parts["policy"]) is cls
-    kwargs = parts["policy_kwargs"]
+    kwargs = parts["policy"].constructor_arguments()
     assert all(isinstance(v, (int, float, str, bool, list)) for v in kwargs.values()), kwargs
-    save_checkpoint(tmp_path / "checkpoint.pt", policy=parts["policy"], policy_kwargs=kwargs, iteration=0)
+    save_checkpoint(tmp_path / "checkpoint.pt", policy=parts["policy"], iteration=0)
     loaded = load_policy(tmp_path)
     x = parts["task"].initial_state(5, torch.Generator().manual_seed(0))
     assert torch.equal(loaded.act(0, x), parts["policy"].act(0, x))

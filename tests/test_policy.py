@@ -114,10 +114,9 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     policy = _policy(init_std=0.5, min_std=0.01)
     policy.offset.copy_(offset)
     policy.gain.copy_(gain)
-    kwargs = {"horizon": T, "state_dim": n, "action_dim": m, "init_std": 0.5, "min_std": 0.01}
-    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, policy_kwargs=kwargs, iteration=3)
+    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, iteration=3)
     loaded = load_policy(tmp_path)
-    assert isinstance(loaded, LinearGaussianPolicy)
+    assert isinstance(loaded, LinearGaussianPolicy) and loaded.min_std == 0.01
     for t in range(T):
         assert torch.equal(loaded.act(t, x[t]), policy.act(t, x[t]))
 

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from pireps_torch.algorithms.base import AlgorithmDefaults
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.algorithms.values import path_values
-from pireps_torch.algorithms.base import AlgorithmDefaults
 from pireps_torch.gaussian import entropy_projection, gaussian_entropy, weighted_scatter
 from pireps_torch.policies.base import (
     HasExplorationCovariance,

@@ -57,7 +57,11 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         cov_shape: tuple[int, ...] | None = None,
     ) -> None:
         super().__init__()
-        for name, value in (("horizon", horizon), ("state_dim", state_dim), ("action_dim", action_dim)):
+        for name, value in (
+            ("horizon", horizon),
+            ("state_dim", state_dim),
+            ("action_dim", action_dim),
+        ):
             check_positive_int(name, value)
         check_positive("init_std", init_std)
         check_positive("min_std", min_std)
@@ -81,8 +85,12 @@ class GaussianPolicy(SelfDescribing, nn.Module):
             >>> policy = LinearGaussianPolicy.for_task(SwingUpTask(), init_std=2.0)
         """
         arguments = {
-            "horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim,
-            "dtype": task.noise_cov.dtype, "device": task.noise_cov.device, **kwargs,
+            "horizon": task.horizon,
+            "state_dim": task.state_dim,
+            "action_dim": task.action_dim,
+            "dtype": task.noise_cov.dtype,
+            "device": task.noise_cov.device,
+            **kwargs,
         }
         return cls(**arguments)
 
@@ -104,7 +112,7 @@ class GaussianPolicy(SelfDescribing, nn.Module):
     ) -> torch.Tensor:
         """u ~ N(μ_t(x), Σ_t), shape (..., m); all randomness from ``generator``."""
         xi = standard_normal(
-            x.shape[:-1] + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device
+            (*x.shape[:-1], self.action_dim), generator=generator, dtype=x.dtype, device=x.device
         )
         return self.mean(t, x) + xi @ torch.linalg.cholesky(self.cov[t]).T
 

@@ -1,6 +1,12 @@
 """Control tasks: dynamics, initial states, rewards, noise and evaluation."""
 
-from pireps_torch.tasks.base import Task, control_noise_cov, resolve_dtype, saturate_command
+from pireps_torch.tasks.base import (
+    Task,
+    TaskDefaults,
+    control_noise_cov,
+    resolve_dtype,
+    saturate_command,
+)
 from pireps_torch.tasks.bimodal import ObstacleTask
 from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_integrator
 from pireps_torch.tasks.swingup import SwingUpTask
@@ -10,6 +16,7 @@ __all__ = [
     "ObstacleTask",
     "SwingUpTask",
     "Task",
+    "TaskDefaults",
     "control_noise_cov",
     "double_integrator",
     "resolve_dtype",

@@ -6,9 +6,9 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import torch
 
+from pireps_torch.describe import SelfDescribing
 from pireps_torch.dynamics import Dynamics
 from pireps_torch.dynamics.base import clip_torque
-from pireps_torch.validation import resolve_dtype
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
@@ -79,3 +79,28 @@ def saturate_command(task: Task, u: torch.Tensor) -> torch.Tensor:
     """
     limit = task.torque_limit if task.clip_command else task.dynamics.torque_limit
     return clip_torque(u, limit)
+
+
+class TaskDefaults(SelfDescribing):
+    """The `Task` members most tasks share, for a task of your own to inherit: no command
+    clip before the noise (the dynamics saturates ũ, if at all), `saturate` by the
+    dynamics' limit, ``state_dim``/``action_dim`` those of the dynamics, and the
+    constructor arguments recorded (`SelfDescribing`). Define ``dynamics``, ``horizon``,
+    ``temperature``, ``noise_cov``, ``initial_state``, ``reward`` and ``metrics``.
+    """
+
+    dynamics: Dynamics
+    clip_command: bool = False
+    torque_limit: torch.Tensor | None = None
+
+    @property
+    def state_dim(self) -> int:
+        return self.dynamics.state_dim
+
+    @property
+    def action_dim(self) -> int:
+        return self.dynamics.action_dim
+
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """The command as the system applies it (`saturate_command`), (..., m) → (..., m)."""
+        return saturate_command(self, u)

@@ -17,8 +17,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import LinearGaussianDynamics
-from pireps_torch.describe import SelfDescribing
-from pireps_torch.tasks.base import control_noise_cov, resolve_dtype, saturate_command
+from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
 from pireps_torch.validation import (
     check_int_at_least,
     check_non_negative,
@@ -30,7 +29,7 @@ if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
 
 
-class ObstacleTask(SelfDescribing):
+class ObstacleTask(TaskDefaults):
     """Reach (0, goal_distance) at rest from rest at the origin around a disk of radius r.
 
     Reward r_t(x) = −w_o·max(0, 1 − d_t²/r²)·[t ≥ 1] − (w_g |p_t − g|² + w_v |v_t|²)·[t in
@@ -109,10 +108,6 @@ class ObstacleTask(SelfDescribing):
     @property
     def action_dim(self) -> int:
         return 2
-
-    def saturate(self, u: torch.Tensor) -> torch.Tensor:
-        """The command as the system applies it (`saturate_command`), (..., m) → (..., m)."""
-        return saturate_command(self, u)
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """At rest at the origin with a small uniform spread, shape (N, 4)."""

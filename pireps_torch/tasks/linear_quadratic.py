@@ -9,15 +9,14 @@ import torch
 
 from pireps_torch.dynamics import LinearGaussianDynamics
 from pireps_torch.gaussian import standard_normal
-from pireps_torch.describe import SelfDescribing
-from pireps_torch.tasks.base import control_noise_cov, resolve_dtype, saturate_command
+from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
 from pireps_torch.validation import check_non_negative, check_positive, check_positive_int
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
 
 
-class LinearQuadraticTask(SelfDescribing):
+class LinearQuadraticTask(TaskDefaults):
     """x_{t+1} = A x_t + B ũ_t with reward r_t(x) = −½ xᵀQx for t = 1 … T.
 
     With control cost R = λΣ_ε⁻¹ the optimal path distribution p* is Gaussian and its
@@ -80,10 +79,6 @@ class LinearQuadraticTask(SelfDescribing):
     @property
     def action_dim(self) -> int:
         return self.B.shape[-1]
-
-    def saturate(self, u: torch.Tensor) -> torch.Tensor:
-        """The command as the system applies it (`saturate_command`), (..., m) → (..., m)."""
-        return saturate_command(self, u)
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """x_0 ~ N(initial_mean, diag(initial_std²)), shape (N, n)."""

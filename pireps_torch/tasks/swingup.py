@@ -8,8 +8,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import NLinkPendulum
-from pireps_torch.describe import SelfDescribing
-from pireps_torch.tasks.base import control_noise_cov, resolve_dtype, saturate_command
+from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
 from pireps_torch.validation import (
     check_choice,
     check_int_at_least,
@@ -24,7 +23,7 @@ if TYPE_CHECKING:
 INERTIAS = ("rod", "toolbox")
 
 
-class SwingUpTask(SelfDescribing):
+class SwingUpTask(TaskDefaults):
     """Swing an n-link pendulum up from hanging down and balance it upright.
 
     Reward −(w_q qᵀq + w_q̇ q̇ᵀq̇) on the last ``reward_steps`` states (no angle wrapping);
@@ -128,10 +127,6 @@ class SwingUpTask(SelfDescribing):
     @property
     def action_dim(self) -> int:
         return self.num_links
-
-    def saturate(self, u: torch.Tensor) -> torch.Tensor:
-        """The command as the system applies it (`saturate_command`), (..., m) → (..., m)."""
-        return saturate_command(self, u)
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Hanging down with a small uniform spread, shape (N, 2n)."""
