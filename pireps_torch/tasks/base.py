@@ -9,6 +9,7 @@ import torch
 from pireps_torch.describe import SelfDescribing
 from pireps_torch.dynamics import Dynamics
 from pireps_torch.dynamics.base import clip_torque
+from pireps_torch.validation import resolve_dtype  # noqa: F401 (re-exported: the tasks import it from here)
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
