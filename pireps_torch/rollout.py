@@ -80,7 +80,7 @@ def rollout(
     dynamics, horizon = task.dynamics, task.horizon
     noise_tril = torch.linalg.cholesky(task.noise_cov)
     x = task.initial_state(num_samples, generator)
-    states = x.new_empty((horizon + 1,) + x.shape)
+    states = x.new_empty((horizon + 1, *x.shape))
     commands = x.new_empty((horizon, num_samples, task.action_dim))
     controls = torch.empty_like(commands)
     # The standard normals of all steps' control noise are drawn first (so the stream does

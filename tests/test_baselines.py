@@ -92,5 +92,5 @@ def test_pireps_update_is_the_shared_fit_of_its_weights():
     by_update, by_hand = LinearGaussianPolicy(**dims), LinearGaussianPolicy(**dims)
     algorithm.update(task, by_update, traj, algorithm.init_state())
     by_hand.fit(traj.states[:-1], traj.controls, result.weights, task.noise_cov)
-    for a, b in zip(by_update.state_dict().values(), by_hand.state_dict().values()):
+    for a, b in zip(by_update.state_dict().values(), by_hand.state_dict().values(), strict=True):
         torch.testing.assert_close(a, b)

@@ -99,7 +99,7 @@ def test_entropy_bound_leaves_the_mean_fit_and_an_inactive_bound_unchanged():
     PIREPS(num_samples=200, entropy_loss_bound=1e6).update(task, loose, traj, PIREPS().init_state())
     assert torch.equal(plain.offset, bounded.offset) and torch.equal(plain.gain, bounded.gain)
     assert not torch.equal(plain.cov, bounded.cov)
-    for a, b in zip(plain.state_dict().values(), loose.state_dict().values()):
+    for a, b in zip(plain.state_dict().values(), loose.state_dict().values(), strict=True):
         assert torch.equal(a, b)
 
 
@@ -152,7 +152,7 @@ def test_time_pooling_zero_is_the_paper_update():
     a, b = LinearGaussianPolicy(**dims), LinearGaussianPolicy(**dims)
     PIREPS(num_samples=200).update(task, a, traj, PIREPS().init_state())
     PIREPS(num_samples=200, time_pooling=0, entropy_loss_bound=None).update(task, b, traj, PIREPS().init_state())
-    for x, y in zip(a.state_dict().values(), b.state_dict().values()):
+    for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
         assert torch.equal(x, y)
 
 
@@ -246,5 +246,5 @@ def test_a_resumed_run_with_both_options_equals_the_uninterrupted_one(tmp_path):
     straight = run(4, tmp_path / "straight")
     run(2, tmp_path / "split")
     resumed = run(4, tmp_path / "split", resume_from=tmp_path / "split")
-    for a, b in zip(straight.state_dict().values(), resumed.state_dict().values()):
+    for a, b in zip(straight.state_dict().values(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b)

@@ -42,7 +42,7 @@ def test_step_based_pireps_converges_to_the_riccati_gains():
     gains = []
     for _ in range(60):
         traj = rollout(task, policy, 2000, generator=generator)
-        state, metrics = algorithm.update(task, policy, traj, state)
+        state, _metrics = algorithm.update(task, policy, traj, state)
         gains.append(policy.gain.clone())
     averaged = torch.stack(gains[-30:]).mean(0)
     error = _relative_gain_error(averaged, optimal_gain)

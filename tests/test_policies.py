@@ -87,7 +87,7 @@ def test_fit_is_deterministic_given_the_seed(family):
     for _ in range(2):  # the second fit is warm-started and draws from the next stream
         a.fit(x, u, w, NOISE)
         b.fit(x, u, w, NOISE)
-    for (name, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+    for (name, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.equal(va, vb), name
 
 
@@ -124,7 +124,7 @@ def test_mlp_integer_weights_equal_repeated_samples():
     weighted.fit(x, u, (counts / counts.sum()).to(F64).expand(T, -1), NOISE)
     xr, ur = x.repeat_interleave(counts, dim=1), u.repeat_interleave(counts, dim=1)
     repeated.fit(xr, ur, _uniform(xr.shape[:2]), NOISE)
-    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values()):
+    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values(), strict=True):
         assert torch.allclose(a.to(F64), b.to(F64), atol=1e-9), name
 
 
@@ -179,7 +179,8 @@ def test_mixture_fit_recovers_known_experts():
     policy.fit(x, u, _uniform((T, x.shape[1])), NOISE)
     # Components are identified up to order: sort them by their gate's state mean.
     order = policy.state_mean[..., 0].argsort(dim=1)  # (T, K): left cluster first
-    take = lambda buf: buf.gather(1, order.reshape(T, 2, *([1] * (buf.ndim - 2))).expand_as(buf))
+    def take(buf):
+        return buf.gather(1, order.reshape(T, 2, *([1] * (buf.ndim - 2))).expand_as(buf))
     assert torch.allclose(take(policy.offset), offset.expand(T, -1, -1), atol=0.08)
     assert torch.allclose(take(policy.gain), gain.expand(T, -1, -1, -1), atol=0.04)
     assert torch.allclose(take(policy.cov), policy_cov.expand(T, -1, -1, -1), atol=0.015)
@@ -211,7 +212,7 @@ def test_mixture_integer_weights_equal_repeated_samples():
     weighted.fit(x, u, (counts / counts.sum()).to(F64).expand(T, -1), NOISE)
     xr, ur = x.repeat_interleave(counts, dim=1), u.repeat_interleave(counts, dim=1)
     repeated.fit(xr, ur, _uniform(xr.shape[:2]), NOISE)
-    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values()):
+    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values(), strict=True):
         assert torch.allclose(a, b, atol=1e-9), name
 
 

@@ -94,7 +94,7 @@ def test_log_prob_is_the_density_of_the_total_control():
 
 
 def test_sample_has_the_exploration_covariance():
-    _, _, policy_cov, _, x, _ = _data(5)
+    _, _, policy_cov, _, _x, _ = _data(5)
     policy = _policy()
     policy.cov.copy_(policy_cov)
     u = policy.sample(1, torch.zeros(200000, n, dtype=torch.float64), torch.Generator().manual_seed(0))
@@ -110,7 +110,7 @@ def test_open_loop_keeps_zero_gains():
 
 
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
-    offset, gain, policy_cov, _, x, _ = _data(7)
+    offset, gain, _policy_cov, _, x, _ = _data(7)
     policy = _policy(init_std=0.5, min_std=0.01)
     policy.offset.copy_(offset)
     policy.gain.copy_(gain)

@@ -12,10 +12,9 @@ import torch
 
 from pireps_torch.algorithms.dual import solve_dual
 from pireps_torch.algorithms.features import state_features
-from pireps_torch.dynamics import NLinkPendulum
-from pireps_torch.dynamics import fused, nlink
-from pireps_torch.policies import LinearGaussianPolicy
+from pireps_torch.dynamics import NLinkPendulum, fused, nlink
 from pireps_torch.gaussian import log_density, standard_normal
+from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import RolloutDiverged, rollout
 from pireps_torch.tasks import SwingUpTask
 
@@ -87,7 +86,7 @@ def test_large_batches_take_the_column_path_and_agree():
     system = chain(4, torque_limit=20.0)
     x, tau = states(nlink._COLUMNS_MIN_BATCH, 4, seed=20)
     whole = system.step(0, x, tau)  # column form
-    parts = torch.cat([system.step(0, xs, us) for xs, us in zip(x.split(1000), tau.split(1000))])
+    parts = torch.cat([system.step(0, xs, us) for xs, us in zip(x.split(1000), tau.split(1000), strict=True)])
     torch.testing.assert_close(whole, parts, rtol=1e-12, atol=1e-11)
 
 
@@ -202,7 +201,7 @@ def test_standard_normal_moments():
     # Mean, variance, skewness and excess kurtosis of N(0, 1), within 5 standard errors.
     moments = [values.mean(), values.var() - 1, (values**3).mean(), (values**4).mean() - 3]
     errors = [1, math.sqrt(2), math.sqrt(15), math.sqrt(96)]
-    for moment, error in zip(moments, errors):
+    for moment, error in zip(moments, errors, strict=True):
         assert abs(float(moment)) < 5 * error / 1000
 
 

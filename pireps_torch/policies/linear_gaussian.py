@@ -60,7 +60,7 @@ class LinearGaussianPolicy(GaussianPolicy):
         shape = x.shape
         flat = x.reshape(shape[0], -1, shape[-1])
         mu = self.offset[:, None, :] + flat @ self.gain.transpose(-1, -2)
-        return mu.reshape(shape[:-1] + (self.action_dim,))
+        return mu.reshape((*shape[:-1], self.action_dim))
 
     def log_prob(
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor

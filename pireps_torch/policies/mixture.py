@@ -132,7 +132,7 @@ class MixturePolicy(GaussianPolicy):
         """g_tk(x), shape (..., K) for x of shape (..., n)."""
         flat = x.reshape(1, -1, self.state_dim)
         log_g = self._log_gates(flat, slice(t, t + 1))[0]  # (K, M)
-        return log_g.exp().T.reshape(x.shape[:-1] + (self.num_components,))
+        return log_g.exp().T.reshape((*x.shape[:-1], self.num_components))
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The deterministic command (see ``deterministic_action``), (..., m)."""
@@ -145,7 +145,7 @@ class MixturePolicy(GaussianPolicy):
             out = experts.gather(0, best[None, :, None].expand(1, -1, self.action_dim))[0]
         else:
             out = (log_g.exp()[..., None] * experts).sum(0)
-        return out.reshape(x.shape[:-1] + (self.action_dim,))
+        return out.reshape((*x.shape[:-1], self.action_dim))
 
     def sample(
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
@@ -157,10 +157,10 @@ class MixturePolicy(GaussianPolicy):
         gates = self._log_gates(flat, steps)[0].exp().T  # (M, K)
         k = torch.multinomial(gates, 1, generator=generator)[:, 0]  # (M,)
         index = torch.arange(k.shape[0], device=x.device)
-        xi = standard_normal(k.shape + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device)
+        xi = standard_normal((*k.shape, self.action_dim), generator=generator, dtype=x.dtype, device=x.device)
         tril = torch.linalg.cholesky(self.cov[t])[k]  # (M, m, m)
         u = experts[k, index] + (tril @ xi[..., None])[..., 0]
-        return u.reshape(x.shape[:-1] + (self.action_dim,))
+        return u.reshape((*x.shape[:-1], self.action_dim))
 
     def log_prob(
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
@@ -205,7 +205,7 @@ class MixturePolicy(GaussianPolicy):
             re-seeded by a split).
         """
         T, N = x.shape[:2]
-        if T != self.horizon or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
+        if self.horizon != T or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
             raise ValueError(
                 f"fit expects x (T={self.horizon}, N, n), u_total (T, N, m), weights (T, N), got "
                 f"{tuple(x.shape)}, {tuple(u_total.shape)}, {tuple(weights.shape)}"
@@ -257,7 +257,8 @@ class MixturePolicy(GaussianPolicy):
         scale = torch.diagonal(scatter, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)  # (T, K)
         eye_n = torch.eye(n, dtype=x.dtype, device=x.device)
         scatter = scatter + (self.ridge * scale + 1e-12)[..., None, None] * eye_n
-        expand = lambda a: a[:, None].expand(T, K, *a.shape[1:]).reshape(T * K, *a.shape[1:])
+        def expand(a):
+            return a[:, None].expand(T, K, *a.shape[1:]).reshape(T * K, *a.shape[1:])
         coef, total = weighted_least_squares(expand(x), expand(u), omega.reshape(T * K, N), self.ridge)
         self.log_weight.copy_(mass.clamp_min(1e-300).log())
         self.state_mean.copy_(mean)

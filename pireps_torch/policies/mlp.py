@@ -146,7 +146,7 @@ class MLPPolicy(GaussianPolicy):
     def _forward(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """μ_θ(x, t) for broadcastable t (...,) and x (..., n) → (..., m)."""
         z = (x - self.state_shift) / self.state_scale
-        time = self._time_encoding(t).expand(z.shape[:-1] + (-1,))
+        time = self._time_encoding(t).expand((*z.shape[:-1], -1))
         out = self.net(torch.cat([z, time], dim=-1))
         return self.action_shift + self.action_scale * out
 
@@ -225,7 +225,7 @@ class MLPPolicy(GaussianPolicy):
             after the fit), ``fit_epochs`` (epochs run).
         """
         T, N = x.shape[:2]
-        if T != self.horizon or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
+        if self.horizon != T or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
             raise ValueError(
                 f"fit expects x (T={self.horizon}, N, n), u_total (T, N, m), weights (T, N), got "
                 f"{tuple(x.shape)}, {tuple(u_total.shape)}, {tuple(weights.shape)}"
@@ -266,7 +266,7 @@ class MLPPolicy(GaussianPolicy):
         batch = size if self.batch_size == 0 else min(self.batch_size, size)
         scale = size / batch  # an unbiased estimate of the full weighted sum
         best, best_state, stale = math.inf, None, 0
-        for epoch in range(1, self.epochs + 1):
+        for epoch in range(1, self.epochs + 1):  # noqa: B007 (returned: the epochs run)
             order = (torch.randperm(size, generator=generator, device=train[0].device)
                      if batch < size else None)
             for start in range(0, size - batch + 1, batch):
@@ -288,6 +288,6 @@ class MLPPolicy(GaussianPolicy):
                     break
         if best_state is not None:
             with torch.no_grad():
-                for p, saved in zip(params, best_state):
+                for p, saved in zip(params, best_state, strict=True):
                     p.copy_(saved)
         return epoch
