@@ -11,6 +11,7 @@ import torch
 
 from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.describe import class_path
+from pireps_torch.dynamics.base import Dynamics
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
 from pireps_torch.validation import ConfigError, protocol_members
@@ -19,8 +20,8 @@ from pireps_torch.validation import ConfigError, protocol_members
 def check_compatible(*, task: Task, policy: Policy, algorithm: Algorithm) -> None:
     """The parts fit together.
 
-    Checks, in order: each part has every member of its protocol (`Task`, `Policy`,
-    `Algorithm`); the policy covers the task's horizon and dimensions; the algorithm
+    Checks, in order: each part has every member of its protocol (`Task` and its
+    `Dynamics`, `Policy`, `Algorithm`); the policy covers the task's horizon and dimensions; the algorithm
     accepts the task (``check_task``) and the policy (``check_policy``: the capabilities
     its options need, e.g. an exploration covariance for ``entropy_loss_bound``); the
     policy is on the task's dtype and device and commands (2, m) for two of its states.
@@ -29,6 +30,7 @@ def check_compatible(*, task: Task, policy: Policy, algorithm: Algorithm) -> Non
         ConfigError: naming the part, the setting and what is missing or mismatched.
     """
     _check_protocol("task", task, Task)
+    _check_protocol("task.dynamics", task.dynamics, Dynamics)
     _check_protocol("policy", policy, Policy)
     _check_protocol("algorithm", algorithm, Algorithm)
     sizes = (

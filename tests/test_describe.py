@@ -339,3 +339,25 @@ def test_a_part_lacking_protocol_members_is_named():
         ConfigError, match=r"task: builtins.object lacks action_dim, clip_command, dynamics"
     ):
         check_compatible(task=object(), policy=policy, algorithm=Whole())
+
+
+def test_a_moved_policy_describes_where_it_is(tmp_path):
+    policy = LinearGaussianPolicy(horizon=6, state_dim=2, action_dim=1).to(torch.float32)
+    assert policy.constructor_arguments()["dtype"] == "float32"
+    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, iteration=0)
+    assert load_policy(tmp_path).cov.dtype == torch.float32
+
+
+def test_a_dynamics_without_torque_limit_is_named():
+    class Bare:
+        state_dim, action_dim, dt = 2, 1, 0.1
+
+        def step(self, t, x, u, generator=None):
+            return x
+
+    task = _small_task()
+    task.dynamics = Bare()
+    with pytest.raises(
+        ConfigError, match=r"task.dynamics: .*Bare lacks torque_limit of the Dynamics"
+    ):
+        check_compatible(task=task, policy=LinearGaussianPolicy.for_task(task), algorithm=PIREPS())

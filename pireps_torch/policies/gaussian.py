@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from pireps_torch.describe import SelfDescribing
+from pireps_torch.describe import SelfDescribing, plain
 from pireps_torch.gaussian import project_psd, standard_normal
 from pireps_torch.validation import check_positive, check_positive_int, resolve_dtype
 
@@ -93,6 +93,13 @@ class GaussianPolicy(SelfDescribing, nn.Module):
             **kwargs,
         }
         return cls(**arguments)
+
+    def constructor_arguments(self) -> dict[str, Any]:
+        """The constructor's arguments (`SelfDescribing`), with ``dtype`` and ``device``
+        those of the tensors now (after a ``.to(…)``, the policy is rebuilt where it is)."""
+        arguments = super().constructor_arguments()
+        arguments.update(dtype=plain(self.cov.dtype), device=plain(self.cov.device))
+        return arguments
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The deterministic command μ_t(x), (..., m) for x (..., n)."""
