@@ -25,12 +25,12 @@ import re
 import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 
-from pireps_torch.describe import describe
 from pireps_torch.describe import class_path as _class_path_of_type
+from pireps_torch.describe import describe
 
 FORMAT = "pireps_torch.checkpoint/1"
 REQUIRED_KEYS = ("format", "iteration", "policy_class", "policy_kwargs", "policy_state")
@@ -38,6 +38,19 @@ REQUIRED_KEYS = ("format", "iteration", "policy_class", "policy_kwargs", "policy
 
 CHECKPOINT_NAME = "checkpoint.pt"
 _SCALARS = (bool, int, float, str, type(None))
+
+
+@runtime_checkable
+class PlainState(Protocol):
+    """An algorithm state of its own type that converts itself to and from plain values."""
+
+    def state_dict(self) -> Any:
+        """The state as plain values (tensors, numbers, strings, None, containers)."""
+        ...
+
+    def load_state_dict(self, plain: Any) -> Any:
+        """The state restored from `state_dict`'s values (returned, or None when in place)."""
+        ...
 
 
 class CheckpointError(RuntimeError):
@@ -119,7 +132,7 @@ def check_plain(obj: Any, where: str) -> None:
 
 def state_to_plain(state: Any, where: str = "algorithm state") -> Any:
     """Algorithm state as plain values (see the module docstring for what is supported)."""
-    if hasattr(state, "state_dict") and not isinstance(state, torch.Tensor):
+    if isinstance(state, PlainState):
         plain = state.state_dict()
         check_plain(plain, f"{where}.state_dict()")
         return plain
@@ -154,7 +167,7 @@ def state_from_plain(
         device: where tensors go that the template has no counterpart for (e.g. the entries
             of a list that grew during training); None leaves them on the CPU.
     """
-    if hasattr(template, "state_dict") and not isinstance(template, torch.Tensor):
+    if isinstance(template, PlainState):
         restored = template.load_state_dict(plain)  # a new state, or None when done in place
         return restored if isinstance(restored, type(template)) else template
 

@@ -21,8 +21,8 @@ def check_compatible(*, task: Task, policy: Policy, algorithm: Algorithm) -> Non
     """The parts fit together.
 
     Checks, in order: each part has every member of its protocol (`Task` and its
-    `Dynamics`, `Policy`, `Algorithm`); the policy covers the task's horizon and dimensions; the algorithm
-    accepts the task (``check_task``) and the policy (``check_policy``: the capabilities
+    `Dynamics`, `Policy`, `Algorithm`); the policy covers the task's horizon and
+    dimensions; the algorithm accepts the task (``check_task``) and the policy (``check_policy``: the capabilities
     its options need, e.g. an exploration covariance for ``entropy_loss_bound``); the
     policy is on the task's dtype and device and commands (2, m) for two of its states.
 

@@ -15,7 +15,7 @@ def quadratic_features(x: torch.Tensor) -> torch.Tensor:
         φ(x) = [x_1 … x_n, x_i x_j for i ≤ j], shape (..., n + n(n+1)/2).
     """
     n = x.shape[-1]
-    phi = x.new_empty(x.shape[:-1] + (n + n * (n + 1) // 2,))
+    phi = x.new_empty((*x.shape[:-1], n + n * (n + 1) // 2))
     phi[..., :n] = x
     start = n
     for i in range(n):  # x_i x_j for j >= i, written in place: no (..., d) temporaries

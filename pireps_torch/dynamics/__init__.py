@@ -1,6 +1,6 @@
 """Batched discrete-time systems: the `Dynamics` protocol and its implementations."""
 
-from .base import Dynamics, HasAngles
+from .base import Dynamics, HasAngles, HasJointPositions
 from .ensemble import EnsembleDynamics, MLPEnsemble, fit_ensemble
 from .learned import LearnedLinearDynamics, LinearModels, ModelDynamics, fit_linear_models
 from .linear import LinearGaussianDynamics
@@ -10,6 +10,7 @@ __all__ = [
     "Dynamics",
     "EnsembleDynamics",
     "HasAngles",
+    "HasJointPositions",
     "LearnedLinearDynamics",
     "LinearGaussianDynamics",
     "LinearModels",

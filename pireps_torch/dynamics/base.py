@@ -59,6 +59,15 @@ class HasAngles(Protocol):
     angle_dims: int
 
 
+@runtime_checkable
+class HasJointPositions(Protocol):
+    """A planar chain whose link ends can be drawn (the swing-up pictures)."""
+
+    def joint_positions(self, q: torch.Tensor) -> torch.Tensor:
+        """Base and link-end positions (x, z), q (..., n) → (..., n + 1, 2)."""
+        ...
+
+
 def clip_torque(u: torch.Tensor, limit: torch.Tensor | None) -> torch.Tensor:
     """sat(ũ) = clip(ũ, −limit, limit) per entry, the identity without a limit (ALGORITHM.md §1).
 

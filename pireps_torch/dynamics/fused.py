@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import torch
 
@@ -162,7 +162,7 @@ def advance(
     q, qd, u = list(cols[:n]), list(cols[n:]), tau.unbind(dim)
 
     def axpy(y: Columns, alpha: float, z: Columns) -> Columns:
-        return [torch.add(yi, zi, alpha=alpha) for yi, zi in zip(y, z)]
+        return [torch.add(yi, zi, alpha=alpha) for yi, zi in zip(y, z)]  # noqa: B905 (n columns each; traced by torch.compile)
 
     for _ in range(substeps):
         if integrator == "semi_implicit_euler":
@@ -180,11 +180,11 @@ def advance(
             k4 = accel(axpy(q, h, qd3), qd4, u, c)
             q = [
                 qi + (h / 6.0) * (a + 2.0 * b + 2.0 * cc + d)
-                for qi, a, b, cc, d in zip(q, qd, qd2, qd3, qd4)
+                for qi, a, b, cc, d in zip(q, qd, qd2, qd3, qd4)  # noqa: B905 (as in axpy)
             ]
             qd = [
                 vi + (h / 6.0) * (a + 2.0 * b + 2.0 * cc + d)
-                for vi, a, b, cc, d in zip(qd, k1, k2, k3, k4)
+                for vi, a, b, cc, d in zip(qd, k1, k2, k3, k4)  # noqa: B905 (as in axpy)
             ]
     return torch.stack(q + qd, dim)
 
@@ -217,7 +217,7 @@ class CompiledAdvance:
     """
 
     PARALLEL_MIN_BATCH = 8192
-    _compiled: dict[bool, object] = {}
+    _compiled: ClassVar[dict[bool, object]] = {}
     failed = False
 
     @classmethod

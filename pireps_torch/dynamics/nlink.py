@@ -28,13 +28,13 @@ from collections.abc import Sequence
 
 import torch
 
+from pireps_torch.describe import SelfDescribing
 from pireps_torch.dynamics.fused import (
     ChainCoefficients,
     CompiledAdvance,
     advance,
     two_link_accel,
 )
-from pireps_torch.describe import SelfDescribing
 from pireps_torch.validation import check_positive_int, resolve_dtype
 
 INTEGRATORS = ("semi_implicit_euler", "rk4", "euler")

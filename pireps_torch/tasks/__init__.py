@@ -1,6 +1,7 @@
 """Control tasks: dynamics, initial states, rewards, noise and evaluation."""
 
 from pireps_torch.tasks.base import (
+    HasBalanceError,
     Task,
     TaskDefaults,
     control_noise_cov,
@@ -12,6 +13,7 @@ from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_inte
 from pireps_torch.tasks.swingup import SwingUpTask
 
 __all__ = [
+    "HasBalanceError",
     "LinearQuadraticTask",
     "ObstacleTask",
     "SwingUpTask",

@@ -74,6 +74,15 @@ class Task(Protocol):
         ...
 
 
+@runtime_checkable
+class HasBalanceError(Protocol):
+    """A task with a per-rollout balance error (the swing-up's, for the pictures' titles)."""
+
+    def balance_rms(self, states: torch.Tensor) -> torch.Tensor:
+        """RMS of the joint angles over the rewarded states, (T+1, N, n) → (N,)."""
+        ...
+
+
 def saturate_command(task: Task, u: torch.Tensor) -> torch.Tensor:
     """``u`` clipped to the limit the task applies: ``task.torque_limit`` when
     ``clip_command``, else the dynamics' ``torque_limit`` (None: unchanged); (..., m) → (..., m).
