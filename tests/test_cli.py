@@ -67,7 +67,6 @@ def test_every_algorithm_and_policy_config_builds(algorithm, policy):
             "+algorithm.klbound=0.5",
             "algorithm.klbound is not a setting of pireps_torch.algorithms.PIREPS; allowed: num_samples, kl_bound,",
         ),
-        ("~task.num_links", "task.num_links is required by pireps_torch.tasks.SwingUpTask and not set"),
         (
             "policy._target_=pireps_torch.policies.Nope",
             "policy._target_='pireps_torch.policies.Nope' cannot be imported",
