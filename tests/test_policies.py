@@ -69,12 +69,10 @@ def test_checkpoint_round_trip_gives_identical_actions(family, tmp_path):
     x, u, w = _random_data(seed=2)
     policy = FAMILIES[family]()
     policy.fit(x, u, w, NOISE)
-    kwargs = {"horizon": T, "state_dim": n, "action_dim": m}
-    if family == "mlp":
-        kwargs.update(hidden_sizes=[16, 16], epochs=20, batch_size=1024)
-    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, policy_kwargs=kwargs, iteration=1)
+    save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, iteration=1)
     loaded = load_policy(tmp_path)
     assert type(loaded) is type(policy)
+    assert loaded.constructor_arguments() == policy.constructor_arguments()
     for t in range(T):
         assert torch.equal(loaded.act(t, x[t]), policy.act(t, x[t]))
     assert torch.equal(loaded.log_prob(x, u, NOISE), policy.log_prob(x, u, NOISE))
@@ -89,7 +87,7 @@ def test_fit_is_deterministic_given_the_seed(family):
     for _ in range(2):  # the second fit is warm-started and draws from the next stream
         a.fit(x, u, w, NOISE)
         b.fit(x, u, w, NOISE)
-    for (name, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+    for (name, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.equal(va, vb), name
 
 
@@ -126,7 +124,7 @@ def test_mlp_integer_weights_equal_repeated_samples():
     weighted.fit(x, u, (counts / counts.sum()).to(F64).expand(T, -1), NOISE)
     xr, ur = x.repeat_interleave(counts, dim=1), u.repeat_interleave(counts, dim=1)
     repeated.fit(xr, ur, _uniform(xr.shape[:2]), NOISE)
-    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values()):
+    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values(), strict=True):
         assert torch.allclose(a.to(F64), b.to(F64), atol=1e-9), name
 
 
@@ -181,7 +179,8 @@ def test_mixture_fit_recovers_known_experts():
     policy.fit(x, u, _uniform((T, x.shape[1])), NOISE)
     # Components are identified up to order: sort them by their gate's state mean.
     order = policy.state_mean[..., 0].argsort(dim=1)  # (T, K): left cluster first
-    take = lambda buf: buf.gather(1, order.reshape(T, 2, *([1] * (buf.ndim - 2))).expand_as(buf))
+    def take(buf):
+        return buf.gather(1, order.reshape(T, 2, *([1] * (buf.ndim - 2))).expand_as(buf))
     assert torch.allclose(take(policy.offset), offset.expand(T, -1, -1), atol=0.08)
     assert torch.allclose(take(policy.gain), gain.expand(T, -1, -1, -1), atol=0.04)
     assert torch.allclose(take(policy.cov), policy_cov.expand(T, -1, -1, -1), atol=0.015)
@@ -213,7 +212,7 @@ def test_mixture_integer_weights_equal_repeated_samples():
     weighted.fit(x, u, (counts / counts.sum()).to(F64).expand(T, -1), NOISE)
     xr, ur = x.repeat_interleave(counts, dim=1), u.repeat_interleave(counts, dim=1)
     repeated.fit(xr, ur, _uniform(xr.shape[:2]), NOISE)
-    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values()):
+    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values(), strict=True):
         assert torch.allclose(a, b, atol=1e-9), name
 
 
@@ -256,9 +255,9 @@ def test_policy_configs_build_and_rebuild_from_plain_kwargs(name, cls, tmp_path)
         cfg = compose(config_name="config", overrides=[f"policy={name}", "seed=4"])
     parts = build(cfg)
     assert type(parts["policy"]) is cls
-    kwargs = parts["policy_kwargs"]
+    kwargs = parts["policy"].constructor_arguments()
     assert all(isinstance(v, (int, float, str, bool, list)) for v in kwargs.values()), kwargs
-    save_checkpoint(tmp_path / "checkpoint.pt", policy=parts["policy"], policy_kwargs=kwargs, iteration=0)
+    save_checkpoint(tmp_path / "checkpoint.pt", policy=parts["policy"], iteration=0)
     loaded = load_policy(tmp_path)
     x = parts["task"].initial_state(5, torch.Generator().manual_seed(0))
     assert torch.equal(loaded.act(0, x), parts["policy"].act(0, x))

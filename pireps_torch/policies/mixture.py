@@ -32,19 +32,18 @@ from pireps_torch.gaussian import (
     weighted_scatter,
 )
 from pireps_torch.policies.base import fit_generator
+from pireps_torch.policies.gaussian import GaussianPolicy
 from pireps_torch.validation import (
     check_choice,
     check_int_at_least,
     check_non_negative,
-    check_positive,
     check_positive_int,
-    resolve_dtype,
 )
 
 DETERMINISTIC_ACTIONS = ("expert", "mean")
 
 
-class MixturePolicy(nn.Module):
+class MixturePolicy(GaussianPolicy):
     """A time-varying mixture of K linear-Gaussian experts with Gaussian gates.
 
     Args:
@@ -91,25 +90,23 @@ class MixturePolicy(nn.Module):
         dtype: torch.dtype | str = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
-        super().__init__()
-        for name, value in (("horizon", horizon), ("state_dim", state_dim), ("action_dim", action_dim),
-                            ("num_components", num_components), ("em_iterations", em_iterations)):
+        for name, value in (("num_components", num_components), ("em_iterations", em_iterations)):
             check_positive_int(name, value)
-        check_positive("init_std", init_std)
-        check_positive("min_std", min_std)
+        super().__init__(
+            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
+            min_std=min_std, dtype=dtype, device=device, cov_shape=(horizon, num_components),
+        )
         check_non_negative("ridge", ridge)
         check_non_negative("min_component_weight", min_component_weight)
         if min_component_weight * num_components >= 1:
             raise ValueError(f"min_component_weight must be < 1/num_components, got {min_component_weight}")
         check_choice("deterministic_action", deterministic_action, DETERMINISTIC_ACTIONS)
         check_int_at_least("seed", seed, 0)
-        self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
-        self.num_components, self.min_std, self.em_iterations = num_components, float(min_std), em_iterations
+        self.num_components, self.em_iterations = num_components, em_iterations
         self.ridge, self.min_component_weight = float(ridge), float(min_component_weight)
         self.deterministic_action, self.warm_start, self.seed = deterministic_action, bool(warm_start), seed
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        kw = self._kw
         T, K, n, m = horizon, num_components, state_dim, action_dim
-        self.register_buffer("cov", (init_std**2 * torch.eye(m, **kw)).expand(T, K, m, m).clone())
         self.register_buffer("offset", torch.zeros(T, K, m, **kw))
         self.register_buffer("gain", torch.zeros(T, K, m, n, **kw))
         self.register_buffer("log_weight", torch.full((T, K), -math.log(K), **kw))
@@ -135,7 +132,7 @@ class MixturePolicy(nn.Module):
         """g_tk(x), shape (..., K) for x of shape (..., n)."""
         flat = x.reshape(1, -1, self.state_dim)
         log_g = self._log_gates(flat, slice(t, t + 1))[0]  # (K, M)
-        return log_g.exp().T.reshape(x.shape[:-1] + (self.num_components,))
+        return log_g.exp().T.reshape((*x.shape[:-1], self.num_components))
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The deterministic command (see ``deterministic_action``), (..., m)."""
@@ -148,11 +145,7 @@ class MixturePolicy(nn.Module):
             out = experts.gather(0, best[None, :, None].expand(1, -1, self.action_dim))[0]
         else:
             out = (log_g.exp()[..., None] * experts).sum(0)
-        return out.reshape(x.shape[:-1] + (self.action_dim,))
-
-    def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
-        """The learned controller without exploration (the deterministic command), (..., m)."""
-        return self.mean(t, x)
+        return out.reshape((*x.shape[:-1], self.action_dim))
 
     def sample(
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
@@ -164,10 +157,10 @@ class MixturePolicy(nn.Module):
         gates = self._log_gates(flat, steps)[0].exp().T  # (M, K)
         k = torch.multinomial(gates, 1, generator=generator)[:, 0]  # (M,)
         index = torch.arange(k.shape[0], device=x.device)
-        xi = standard_normal(k.shape + (self.action_dim,), generator=generator, dtype=x.dtype, device=x.device)
+        xi = standard_normal((*k.shape, self.action_dim), generator=generator, dtype=x.dtype, device=x.device)
         tril = torch.linalg.cholesky(self.cov[t])[k]  # (M, m, m)
         u = experts[k, index] + (tril @ xi[..., None])[..., 0]
-        return u.reshape(x.shape[:-1] + (self.action_dim,))
+        return u.reshape((*x.shape[:-1], self.action_dim))
 
     def log_prob(
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
@@ -212,7 +205,7 @@ class MixturePolicy(nn.Module):
             re-seeded by a split).
         """
         T, N = x.shape[:2]
-        if T != self.horizon or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
+        if self.horizon != T or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
             raise ValueError(
                 f"fit expects x (T={self.horizon}, N, n), u_total (T, N, m), weights (T, N), got "
                 f"{tuple(x.shape)}, {tuple(u_total.shape)}, {tuple(weights.shape)}"
@@ -264,14 +257,15 @@ class MixturePolicy(nn.Module):
         scale = torch.diagonal(scatter, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)  # (T, K)
         eye_n = torch.eye(n, dtype=x.dtype, device=x.device)
         scatter = scatter + (self.ridge * scale + 1e-12)[..., None, None] * eye_n
-        expand = lambda a: a[:, None].expand(T, K, *a.shape[1:]).reshape(T * K, *a.shape[1:])
+        def expand(a):
+            return a[:, None].expand(T, K, *a.shape[1:]).reshape(T * K, *a.shape[1:])
         coef, total = weighted_least_squares(expand(x), expand(u), omega.reshape(T * K, N), self.ridge)
         self.log_weight.copy_(mass.clamp_min(1e-300).log())
         self.state_mean.copy_(mean)
         self.state_cov.copy_(project_psd(scatter, 0.0) + 1e-12 * scale[..., None, None] * eye_n)
         self.offset.copy_(coef[..., 0].reshape(T, K, m))
         self.gain.copy_(coef[..., 1:].reshape(T, K, m, n))
-        self.cov.copy_(project_psd(total.reshape(T, K, m, m) - noise_cov, self.min_std**2))
+        self.fit_exploration(total.reshape(T, K, m, m), noise_cov)
 
     def _kmeans_plus_plus(self, x, u, w, generator) -> torch.Tensor:
         """Hard responsibilities (T, K, N) from weighted k-means++ seeds in standardised (x, ũ).

@@ -9,14 +9,14 @@ import torch
 
 from pireps_torch.dynamics import LinearGaussianDynamics
 from pireps_torch.gaussian import standard_normal
-from pireps_torch.tasks.base import control_noise_cov, resolve_dtype
+from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
 from pireps_torch.validation import check_non_negative, check_positive, check_positive_int
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
 
 
-class LinearQuadraticTask:
+class LinearQuadraticTask(TaskDefaults):
     """x_{t+1} = A x_t + B ũ_t with reward r_t(x) = −½ xᵀQx for t = 1 … T.
 
     With control cost R = λΣ_ε⁻¹ the optimal path distribution p* is Gaussian and its

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import NLinkPendulum
-from pireps_torch.tasks.base import control_noise_cov, resolve_dtype
+from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
 from pireps_torch.validation import (
     check_choice,
     check_int_at_least,
@@ -23,7 +23,7 @@ if TYPE_CHECKING:
 INERTIAS = ("rod", "toolbox")
 
 
-class SwingUpTask:
+class SwingUpTask(TaskDefaults):
     """Swing an n-link pendulum up from hanging down and balance it upright.
 
     Reward −(w_q qᵀq + w_q̇ q̇ᵀq̇) on the last ``reward_steps`` states (no angle wrapping);
@@ -32,7 +32,7 @@ class SwingUpTask:
     the share of rollouts whose RMS is below ``success_threshold``.
 
     Args:
-        num_links: n ≥ 1.
+        num_links: n ≥ 1 (2: the paper's double link; every default is that task's).
         dt: control step (s).
         horizon: T control steps.
         torque_limit: |u_i| limit (N·m).
@@ -57,7 +57,7 @@ class SwingUpTask:
     def __init__(
         self,
         *,
-        num_links: int,
+        num_links: int = 2,
         dt: float = 0.066,
         horizon: int = 70,
         torque_limit: float = 10.0,
