@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from pireps_torch.algorithms.base import Algorithm
+from pireps_torch.describe import DescriptionError, describe
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
 from pireps_torch.training.callbacks import Callback, IterationFunction
@@ -64,6 +65,14 @@ def train(
         TrainingFailed: a numerical fault stopped the run; the last good checkpoint is kept.
         ConfigError: the parts do not fit together, or the resume point does not fit.
     """
+    settings = {
+        "seed": seed,
+        "iterations": iterations,
+        "eval_every": eval_every,
+        "eval_samples": eval_samples,
+        "checkpoint_every": checkpoint_every,
+        **_descriptions(task=task, policy=policy, algorithm=algorithm),
+    }
     trainer = Trainer(
         task=task,
         policy=policy,
@@ -75,8 +84,20 @@ def train(
         checkpoint_every=checkpoint_every,
         seed=seed,
         callbacks=callbacks,
+        config=settings,
         resume_from=resume_from,
     )
-    # MERGE: with pireps_torch.describe in, a config of the parts' descriptions here would let
-    # a resumed plain-Python run check its settings as the command line's does
     return trainer.run()
+
+
+def _descriptions(**parts: Any) -> dict[str, Any]:
+    """The parts' constructor arguments as the run's settings, so that resuming with other
+    parts is refused as on the command line; a part that cannot describe itself (a user's
+    class with non-plain arguments) is left out of the check."""
+    described = {}
+    for name, part in parts.items():
+        try:
+            described[name] = describe(part)
+        except DescriptionError:
+            continue
+    return described

@@ -74,7 +74,6 @@ def save_checkpoint(
     policy: torch.nn.Module,
     iteration: int,
     extra: dict[str, Any] | None = None,
-    policy_kwargs: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write atomically (temp file, then rename), so a crash never leaves half a file.
 
@@ -85,14 +84,11 @@ def save_checkpoint(
             stored with its class path and ``state_dict``.
         iteration: iterations completed.
         extra: more plain data (config, RNG states, metrics, ``describe(task)``).
-        policy_kwargs: ignored (the policy states its own arguments); accepted so that
-            callers written for the earlier signature keep working.
 
     Raises:
         pireps_torch.describe.DescriptionError: the policy does not describe itself.
         CheckpointError: ``extra`` holds something a safe checkpoint cannot.
     """
-    del policy_kwargs
     description = describe(policy)
     payload = {
         "format": FORMAT,

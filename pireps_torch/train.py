@@ -33,11 +33,10 @@ from hydra.utils import get_class, instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from pireps_torch.checkpoint import checkpoint_file
+from pireps_torch.compatibility import check_compatible
 from pireps_torch.tasks.base import resolve_dtype
 from pireps_torch.training import ProgressCallback, Trainer, TrainingFailed
 
-# MERGE: from pireps_torch.compatibility import check_compatible (core's)
-from pireps_torch.training.compatibility_shim import check_compatible
 from pireps_torch.validation import (
     ConfigError,
     check_bool,
@@ -147,18 +146,10 @@ def build(cfg: DictConfig) -> dict[str, Any]:
                 f"policy.{key}={given!r} does not fit the task, whose {key} is {value}; "
                 f"leave policy.{key} unset, the policy takes it from the task"
             )
-    # MERGE: delete policy_kwargs here and in the result (core's checkpoint takes the kwargs
-    # from policy.constructor_arguments()); tests/test_policies.py still reads it today
-    policy_kwargs = {
-        k: v
-        for k, v in OmegaConf.to_container(cfg.policy, resolve=True).items()
-        if k not in ("_target_", "dtype", "device")
-    }
-    policy_kwargs.update(dims)
     policy = _build("policy", cfg.policy, **dims)
     algorithm = _build("algorithm", cfg.algorithm)
     check_compatible(task=task, policy=policy, algorithm=algorithm)
-    return {"task": task, "policy": policy, "algorithm": algorithm, "policy_kwargs": policy_kwargs}
+    return {"task": task, "policy": policy, "algorithm": algorithm}
 
 
 def resume_point(cfg: DictConfig, output_dir: Path) -> Path | None:

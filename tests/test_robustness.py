@@ -349,9 +349,8 @@ def test_algorithm_state_round_trips_through_plain_values(tmp_path):
         named=_NamedState(2, [torch.ones(2), torch.zeros(1)]), extra={"a": [1, 2.5, None]},
     )
     plain = state_to_plain(state)
-    # MERGE: drop policy_kwargs={} here and below (core's save_checkpoint asks the policy)
     save_checkpoint(tmp_path / "c.pt", policy=LinearGaussianPolicy(horizon=1, state_dim=1, action_dim=1),
-                    policy_kwargs={}, iteration=0, extra={"algorithm_state": plain})
+                    iteration=0, extra={"algorithm_state": plain})
     loaded = load_checkpoint(tmp_path / "c.pt")["algorithm_state"]  # weights_only=True
     template = _State(0, _Inner(torch.zeros(3)), _NamedState(0, []), {})
     restored = state_from_plain(template, loaded)
@@ -369,7 +368,7 @@ def test_a_state_a_checkpoint_cannot_hold_fails_before_anything_is_written(tmp_p
         trainer.run()
     assert not (tmp_path / "run").exists()
     with pytest.raises(CheckpointError, match="which a safe checkpoint cannot hold"):
-        save_checkpoint(tmp_path / "x.pt", policy=trainer.policy, policy_kwargs={}, iteration=0,
+        save_checkpoint(tmp_path / "x.pt", policy=trainer.policy, iteration=0,
                         extra={"bad": {1, 2}})
     assert not (tmp_path / "x.pt").exists()
 

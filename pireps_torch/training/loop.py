@@ -32,6 +32,7 @@ from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks.base import Task
 from pireps_torch.training import persistence
+from pireps_torch.compatibility import check_compatible
 from pireps_torch.training.callbacks import (
     Callback,
     IterationFunction,
@@ -39,8 +40,6 @@ from pireps_torch.training.callbacks import (
     default_callbacks,
 )
 
-# MERGE: from pireps_torch.compatibility import check_compatible (core's); delete the shim module
-from pireps_torch.training.compatibility_shim import check_compatible
 from pireps_torch.training.faults import (
     FAULTS,
     TrainingFailed,
@@ -88,7 +87,6 @@ class Trainer:
             earlier session logged after the checkpoint); another one starts a new directory
             that inherits the history. None starts afresh, and refuses an ``output_dir`` that
             already holds a checkpoint rather than overwrite it.
-        policy_kwargs: MERGE: delete (core's checkpoint takes them from the policy itself).
     """
 
     def __init__(
@@ -106,7 +104,6 @@ class Trainer:
         callbacks: Iterable[Callback | IterationFunction] = (),
         config: dict[str, Any] | None = None,
         resume_from: str | os.PathLike | None = None,
-        policy_kwargs: dict[str, Any] | None = None,
     ) -> None:
         check_positive_int("iterations", iterations)
         check_positive_int("eval_every", eval_every)
@@ -125,7 +122,6 @@ class Trainer:
         ]
         self.config = dict(config or {})
         self.resume_from = None if resume_from is None else checkpoint_file(resume_from)
-        self.policy_kwargs = policy_kwargs  # MERGE: delete with the argument
         # set by run(): where the run stands, its logger, its summary (metrics.json)
         self.state: RunState | None = None
         self.logger: RunLogger | None = None
@@ -289,12 +285,7 @@ class Trainer:
 
     def _rollouts_at(self, iteration: int) -> int:
         """Real rollouts at ``iteration`` (model-based PI-REPS: a larger first batch)."""
-        # MERGE: return self.algorithm.rollouts_at(iteration) (core gives every built-in
-        # algorithm the method and the Algorithm protocol declares it)
-        per_iteration = getattr(self.algorithm, "rollouts_at", None)
-        return (
-            self.algorithm.num_samples if per_iteration is None else int(per_iteration(iteration))
-        )
+        return int(self.algorithm.rollouts_at(iteration))
 
     def _log(self, iteration: int, metrics: dict[str, float]) -> None:
         self.logger.log(iteration, metrics)
@@ -327,7 +318,6 @@ class Trainer:
             elapsed_s=state.elapsed_s + time.perf_counter() - self._session_start,
             task=self.task,
             algorithm=self.algorithm,
-            policy_kwargs=self.policy_kwargs,
         )
         state.checkpoint_iteration = state.iteration
         self.summary.update(iteration=state.iteration, checkpoint_iteration=state.iteration)

@@ -9,7 +9,6 @@ the uninterrupted run's, bit for bit. Every file is written atomically (temp fil
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import math
@@ -32,6 +31,7 @@ from pireps_torch.checkpoint import (
     state_from_plain,
     state_to_plain,
 )
+from pireps_torch.describe import DescriptionError, describe
 from pireps_torch.logger import flatten_config
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
@@ -191,7 +191,6 @@ def save_run(
     elapsed_s: float,
     task: Task | None = None,
     algorithm: Algorithm | None = None,
-    policy_kwargs: dict[str, Any] | None = None,
 ) -> None:
     """Write the checkpoint of ``state`` (atomically: a crash keeps the previous one).
 
@@ -199,7 +198,6 @@ def save_run(
         elapsed_s: wall time of the whole run so far, all sessions.
         task, algorithm: stored as their descriptions (`_descriptions`), so the file says
             what the policy was trained on and with.
-        policy_kwargs: MERGE: only for today's ``save_checkpoint`` (see `_save_checkpoint`).
     """
     extra = {
         "config": config,
@@ -210,46 +208,15 @@ def save_run(
         "elapsed_s": elapsed_s,
         **_descriptions(task=task, algorithm=algorithm),
     }
-    _save_checkpoint(
-        path, policy=policy, iteration=state.iteration, extra=extra, policy_kwargs=policy_kwargs
-    )
-
-
-def _save_checkpoint(
-    path: Path,
-    *,
-    policy: Policy,
-    iteration: int,
-    extra: dict[str, Any],
-    policy_kwargs: dict[str, Any] | None,
-) -> None:
-    """MERGE: replace by ``save_checkpoint(path, policy=policy, iteration=iteration, extra=extra)``.
-
-    Core's ``save_checkpoint`` takes the policy's kwargs from ``policy.constructor_arguments()``;
-    today's needs them passed: those ``pireps_torch.train.build`` made, else the policy's own.
-    """
-    if "policy_kwargs" not in inspect.signature(save_checkpoint).parameters:
-        save_checkpoint(path, policy=policy, iteration=iteration, extra=extra)
-        return
-    if policy_kwargs is None:
-        own = getattr(policy, "constructor_arguments", None)
-        policy_kwargs = own() if own is not None else {}
-    save_checkpoint(
-        path, policy=policy, policy_kwargs=policy_kwargs, iteration=iteration, extra=extra
-    )
+    save_checkpoint(path, policy=policy, iteration=state.iteration, extra=extra)
 
 
 def _descriptions(**parts: Any) -> dict[str, Any]:
     """``{"task": describe(task), "algorithm": describe(algorithm)}`` for the checkpoint.
 
-    MERGE: core's ``pireps_torch.describe`` is not on this branch yet; at merge import it at
-    the top and drop the ImportError branch. A part that cannot describe itself (a user's
-    class without plain constructor arguments) is left out rather than stopping the run.
+    A part that cannot describe itself (a user's class without plain constructor
+    arguments) is left out rather than stopping the run.
     """
-    try:
-        from pireps_torch.describe import DescriptionError, describe
-    except ImportError:
-        return {}
     described = {}
     for name, part in parts.items():
         if part is None:
