@@ -17,16 +17,17 @@ from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from pireps_torch.dynamics.base import HasJointPositions
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import rollout
-from pireps_torch.tasks.base import Task
+from pireps_torch.tasks.base import HasBalanceError, Task
 
 Panels = Sequence[tuple[int, int]]
 
 
 def can_render(task: Task) -> bool:
     """Whether `swing_up_figure` can draw this task (its dynamics give joint positions)."""
-    return hasattr(getattr(task, "dynamics", None), "joint_positions")
+    return isinstance(task.dynamics, HasJointPositions)
 
 
 def default_panels(num_links: int, horizon: int) -> list[tuple[int, int]]:
@@ -112,7 +113,7 @@ def swing_up_figure(
         _draw_arm(ax, positions, first, last, cmap)
         _frame_axes(ax, reach, f"({chr(97 + k)}) time steps {first} to {last}")
     if title is None:
-        rms = float(task.balance_rms(states[:, None])[0]) if hasattr(task, "balance_rms") else float("nan")
+        rms = float(task.balance_rms(states[:, None])[0]) if isinstance(task, HasBalanceError) else float("nan")
         title = f"{n}-link swing-up, mean policy{' under noise' if noise else ''}: balance RMS {rms:.3f} rad"
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
