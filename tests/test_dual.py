@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import pytest
 import torch
@@ -27,7 +28,9 @@ def _problems(batch=6, n=800, dim=4, scale=1e3, seed=0, residual=0.3):
 
 def _assert_identities(sol, eps=EPS, tol=1e-6):
     assert torch.isfinite(sol.weights).all()
-    assert torch.allclose(sol.weights.sum(-1), torch.ones(sol.weights.shape[0], dtype=torch.float64))
+    assert torch.allclose(
+        sol.weights.sum(-1), torch.ones(sol.weights.shape[0], dtype=torch.float64)
+    )
     assert not sol.fallback.any()
     assert (sol.feature_error <= tol).all(), sol.feature_error
     active = sol.bound_active
@@ -185,11 +188,15 @@ def test_closed_form_derivatives_match_autograd():
     grad, hess, _, _ = dual_module._derivatives(p, theta, beta)
     for b in range(2):
         sub = dual_module._Problem(
-            p.abar[b : b + 1], p.scale[b : b + 1], p.phi[b : b + 1], p.centred[b : b + 1],
-            p.feature_std[b : b + 1], EPS,
+            p.abar[b : b + 1],
+            p.scale[b : b + 1],
+            p.phi[b : b + 1],
+            p.centred[b : b + 1],
+            p.feature_std[b : b + 1],
+            EPS,
         )
 
-        def objective(v):
+        def objective(v, sub=sub):
             return dual_module._objective(sub, v[None, :k], v[k:]).sum()
 
         v = torch.cat([theta[b], beta[b : b + 1]])
@@ -262,7 +269,9 @@ def test_blocks_of_problems_give_the_one_block_solution(monkeypatch, caplog):
     monkeypatch.setattr(dual_module, "_GROUP_ELEMENTS", 2 * values.shape[1])  # blocks 2, 2, 1
     split = solve_dual(values, features, kl_bound=EPS)
     for name in ("weights", "eta", "kl", "feature_error", "log_temperature"):
-        torch.testing.assert_close(getattr(split, name), getattr(whole, name), rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(
+            getattr(split, name), getattr(whole, name), rtol=1e-12, atol=1e-15
+        )
     assert torch.equal(split.iterations, whole.iterations)
     with caplog.at_level("WARNING", logger=dual_module.__name__):
         failed = solve_dual(values, features, kl_bound=EPS, max_iterations=1)
@@ -270,3 +279,29 @@ def test_blocks_of_problems_give_the_one_block_solution(monkeypatch, caplog):
     assert [r.getMessage() for r in caplog.records] == [
         "dual: 5 of 5 problems failed the identity check; using the θ = 0 fallback"
     ]
+
+
+def test_the_weights_ignore_the_order_with_large_offsets():
+    """Values at −1e12 that differ by 1e-3, and a feature at −1e13 that explains them up to
+    its rounding: the computed means carry order-dependent ulps of the offsets, which the
+    centring and the residual must not pass on to the weights."""
+    g = torch.Generator().manual_seed(3)
+    values = -1e12 + 1e-3 * torch.randn(1, 5, generator=g, dtype=torch.float64)
+    features = torch.stack(
+        [10 * torch.randn(1, 5, generator=g, dtype=torch.float64), 10 * values], -1
+    )
+    sol = solve_dual(values, features, kl_bound=1.0)
+    for seed in range(20):
+        perm = torch.randperm(5, generator=torch.Generator().manual_seed(seed))
+        permuted = solve_dual(values[:, perm], features[:, perm], kl_bound=1.0)
+        assert torch.equal(sol.fallback, permuted.fallback)
+        assert (sol.weights[:, perm] - permuted.weights).abs().sum() < 1e-9
+    # The feature identity in exact rational arithmetic, in units of the feature's std.
+    w = [Fraction(x) for x in sol.weights[0].tolist()]
+    for j in range(2):
+        column = [Fraction(x) for x in features[0, :, j].tolist()]
+        mean = sum(column) / len(column)
+        std = math.sqrt(float(sum((x - mean) ** 2 for x in column) / len(column)))
+        assert (
+            abs(float(sum(wi * (x - mean) for wi, x in zip(w, column, strict=True)))) < 1e-6 * std
+        )

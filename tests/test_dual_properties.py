@@ -3,8 +3,9 @@ are a finite probability vector within the KL bound.
 
 Hypothesis draws random, degenerate (ties, constant values, constant or duplicated
 features, fewer samples than features, one outlier) and badly scaled (|A| from 1e-12 to 1e12,
-offsets up to 1e12, features from 1e-8 to 1e8) problems. Examples are derandomised, so a
-failure reproduces on every run, and nothing is written to a `.hypothesis` database.
+offsets up to 1e12, features from 1e-8 to 1e8) problems. How many examples, and whether they are random, is the Hypothesis
+profile's (tests/conftest.py): by default derandomised, so a failure reproduces on every run;
+``HYPOTHESIS_PROFILE=wide`` searches 20 times as many random examples.
 """
 
 from __future__ import annotations
@@ -13,17 +14,19 @@ import math
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pireps_torch.algorithms.dual import solve_dual
 
-PROPERTY_SETTINGS = settings(
-    derandomize=True, database=None, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
 VALUE_KINDS = ("random", "quadratic", "ties", "constant", "outlier", "two_levels")
 FEATURE_KINDS = (
-    "none", "random", "constant_column", "duplicated_columns", "explains_values", "wide",
+    "none",
+    "random",
+    "constant_column",
+    "duplicated_columns",
+    "explains_values",
+    "wide",
 )
 
 
@@ -34,6 +37,11 @@ def _one_math_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def examples(n: int) -> settings:
+    """n examples under the default profile, scaled with the profile's max_examples (100)."""
+    return settings(max_examples=max(1, n * settings.default.max_examples // 100))
 
 
 @st.composite
@@ -100,7 +108,7 @@ def _assert_valid(sol, values, kl_bound, tol=1e-6):
     assert torch.allclose(kl, sol.kl, atol=1e-8)
 
 
-@settings(PROPERTY_SETTINGS, max_examples=80)
+@examples(80)
 @given(dual_problems())
 def test_newton_weights_are_always_a_finite_distribution_within_the_bound(problem):
     """And where no fallback was taken, both identities hold: KL = ε if the bound is active
@@ -115,7 +123,7 @@ def test_newton_weights_are_always_a_finite_distribution_within_the_bound(proble
     assert (sol.kl[ok & ~sol.bound_active] <= kl_bound + 1e-6).all()
 
 
-@settings(PROPERTY_SETTINGS, max_examples=15)
+@examples(15)
 @given(dual_problems())
 def test_lbfgs_weights_are_always_a_finite_distribution_within_the_bound(problem):
     values, features, kl_bound = problem
@@ -123,7 +131,7 @@ def test_lbfgs_weights_are_always_a_finite_distribution_within_the_bound(problem
     _assert_valid(sol, values, kl_bound)
 
 
-@settings(PROPERTY_SETTINGS, max_examples=40)
+@examples(40)
 @given(dual_problems(), st.integers(0, 2**31 - 1))
 def test_the_weights_ignore_the_order_of_the_samples(problem, seed):
     """Permuting the samples permutes the weights (the dual is a function of the set)."""
@@ -138,7 +146,7 @@ def test_the_weights_ignore_the_order_of_the_samples(problem, seed):
     assert (sol.weights[:, perm] - permuted.weights).abs().sum(-1).max() < 1e-5
 
 
-@settings(PROPERTY_SETTINGS, max_examples=40)
+@examples(40)
 @given(dual_problems(), st.sampled_from([1e-3, 1.0, 1e3]), st.floats(-1e3, 1e3))
 def test_shifting_the_values_by_a_constant_leaves_the_weights(problem, factor, shift):
     """A and A + c give the same weights (log-sum-exp with the maximum taken out)."""

@@ -153,10 +153,7 @@ def _prepare(
 ) -> _Problem:
     """The scale-free problems of checked float64 inputs (`_validate`)."""
     batch, n = values.shape
-    mean = features.mean(dim=-2, keepdim=True)
-    # In place when the caller gives up its features (the largest input: 0.8 GB at N = 1e5).
-    centred = features.sub_(mean) if overwrite else features - mean
-    cov = centred.transpose(-1, -2) @ centred / n  # (B, d, d)
+    centred, cov = _centre(features, overwrite)
     feature_std = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
     # The design rows [φ, Ā, 1] are filled in place: φ straight from the whitening product
     # (at N = 1e5 a separate φ and a concatenation cost 0.8 GB and a pass more).
@@ -168,20 +165,61 @@ def _prepare(
     # (θ shifts by c). Taking out the least-squares fit of A on φ first leaves the part
     # of A the features cannot explain, so θ̃ stays O(1) even where φ explains almost all
     # of A (the last steps of the swing-up) and the problem stays well conditioned.
-    fit = (phi.transpose(-1, -2) @ (values - values.mean(dim=-1, keepdim=True))[:, :, None]) / n
-    residual = values - (phi @ fit).squeeze(-1)
+    mean = values.mean(dim=-1, keepdim=True)
+    deviation = values - mean
+    fit = (phi.transpose(-1, -2) @ deviation[:, :, None]) / n
+    spread = deviation.abs().amax(dim=-1)
+    # Where the values sit far from zero against their spread (an offset of 1e12 on values
+    # that differ by 1e-3), A − φ·fit would round to the precision of the offset and erase
+    # a residual below it in some orders of the samples and not in others; the residual is
+    # taken from the deviations A − mean A there (exact: the values are close to their
+    # mean). Elsewhere (every default run) the shift is 0.0, which leaves A's bits alone.
+    shift = torch.where(mean.abs() > 4 * spread[:, None], mean, torch.zeros_like(mean))
+    residual = (values - shift) - (phi @ fit).squeeze(-1)
     top = residual.max(dim=-1, keepdim=True).values
     scale = residual.std(dim=-1, correction=0)
     # Nothing left to explain, up to the round-off of the fit (e.g. A exactly quadratic in x,
     # or |A| ~ 1e12 explained by a feature): uniform weights are optimal. A residual at
     # round-off level would otherwise be blown up to unit spread and weigh noise.
-    spread = (values - values.mean(dim=-1, keepdim=True)).abs().amax(dim=-1)
     noise_floor = 32 * torch.finfo(torch.float64).eps * math.sqrt(phi.shape[-1] + 1) * spread
     degenerate = ~(scale > torch.clamp(noise_floor, min=1e-300))
     scale = torch.where(degenerate, torch.ones_like(scale), scale)
     design[..., k] = torch.where(degenerate[:, None], 0.0, (residual - top) / scale[:, None])
     design[..., k + 1] = 1.0
     return _Problem(design[..., k], scale, design[..., :k], centred, feature_std, kl_bound, design)
+
+
+# A feature whose first-pass mean leaves its centred samples with a mean above this many of
+# their root mean squares is centred once more (below it, the error is far under the
+# solver's tolerance and the second pass is skipped, so ordinary features keep their bits).
+_RECENTRE = 1e-12
+
+
+def _centre(features: torch.Tensor, overwrite: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """The features less their mean, (B, N, d), and their covariance, (B, d, d).
+
+    A feature with an offset far above its spread (−1e13 + O(10)) keeps the rounding error
+    of its computed mean, a few ulps of the offset: its centred samples then have a mean of
+    1e-3 of their spread, and which ulps depends on the order of the samples. The dual
+    would match Σ w φ to that wrong mean and give order-dependent weights, so those
+    features are centred a second time (the deviations are exact, and their own mean is
+    computed to their precision). Constant features are left exactly zero that way.
+    """
+    n = features.shape[-2]
+    mean = features.mean(dim=-2, keepdim=True)
+    # In place when the caller gives up its features (the largest input: 0.8 GB at N = 1e5).
+    centred = features.sub_(mean) if overwrite else features - mean
+    cov = centred.transpose(-1, -2) @ centred / n  # (B, d, d)
+    if centred.shape[-1] == 0:
+        return centred, cov
+    rest = centred.mean(dim=-2, keepdim=True)  # what the first pass left, (B, 1, d)
+    rms = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()[:, None, :]
+    again = rest.abs() > _RECENTRE * rms
+    if bool(again.any()):
+        redo = again.any(dim=-1).flatten().nonzero().squeeze(-1)
+        centred[redo] -= torch.where(again[redo], rest[redo], torch.zeros_like(rest[redo]))
+        cov[redo] = centred[redo].transpose(-1, -2) @ centred[redo] / n
+    return centred, cov
 
 
 def _all_finite(x: torch.Tensor) -> torch.Tensor:

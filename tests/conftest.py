@@ -1,0 +1,22 @@
+"""Hypothesis profiles for the property tests, chosen with ``HYPOTHESIS_PROFILE``.
+
+- ``ci`` (the default): derandomised, no example database. The examples are a function of
+  the test's source and of the Hypothesis version (pinned in the ``test`` extra), so every
+  machine runs the same examples and a failure reproduces on every run.
+- ``wide``: random examples, 20 times as many, saved failures replayed from ``.hypothesis/``:
+  a wider search for bugs, e.g. ``HYPOTHESIS_PROFILE=wide python -m pytest
+  tests/test_dual_properties.py``. It prints a reproduction blob for any failure it finds.
+
+Tests size their own searches as ``examples(n)`` (n at ``ci``, 20 n at ``wide``).
+"""
+
+from __future__ import annotations
+
+import os
+
+from hypothesis import HealthCheck, settings
+
+_COMMON = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
+settings.register_profile("ci", derandomize=True, database=None, max_examples=100, **_COMMON)
+settings.register_profile("wide", derandomize=False, max_examples=2000, print_blob=True, **_COMMON)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
