@@ -305,3 +305,68 @@ def test_the_weights_ignore_the_order_with_large_offsets():
         assert (
             abs(float(sum(wi * (x - mean) for wi, x in zip(w, column, strict=True)))) < 1e-6 * std
         )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"kl_bound": math.inf}, "kl_bound must be a finite number > 0, got inf"),
+        ({"kl_bound": math.nan}, "kl_bound must be a finite number > 0, got nan"),
+        ({"kl_bound": 0.0}, "kl_bound must be a finite number > 0, got 0.0"),
+        ({"kl_bound": True}, "kl_bound must be a finite number > 0, got True"),
+        ({"max_iterations": -1}, "max_iterations must be an integer >= 1, got -1"),
+        ({"max_iterations": 0}, "max_iterations must be an integer >= 1, got 0"),
+        ({"max_iterations": 10.0}, "max_iterations must be an integer >= 1, got 10.0"),
+        ({"tolerance": math.nan}, "tolerance must be a finite number > 0, got nan"),
+        ({"tolerance": -1e-8}, "tolerance must be a finite number > 0, got -1e-08"),
+        ({"check_tolerance": math.inf}, "check_tolerance must be a finite number > 0, got inf"),
+        ({"check_tolerance": math.nan}, "check_tolerance must be a finite number > 0, got nan"),
+        ({"solver": "adam"}, "solver must be one of 'newton', 'lbfgs'; got 'adam'"),
+        ({"overwrite_features": 1}, "overwrite_features must be true or false, got 1"),
+    ],
+)
+def test_bad_arguments_are_refused_by_name(kwargs, message):
+    values, x = _problems(batch=1, n=20)
+    arguments = {"kl_bound": EPS, **kwargs}
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        solve_dual(values, state_features(x), **arguments)
+
+
+@pytest.mark.parametrize(
+    ("values", "features", "message"),
+    [
+        ([[1.0, 2.0]], None, "values must be a torch.Tensor, got list"),
+        (torch.ones(1, 3, dtype=torch.complex128), None, "values must be a real tensor"),
+        (torch.ones(1, 3), torch.ones(1, 3, 1, dtype=torch.bool), "features must be a real tensor"),
+    ],
+)
+def test_inputs_that_are_not_real_tensors_are_refused(values, features, message):
+    with pytest.raises(TypeError, match=message):
+        solve_dual(values, features, kl_bound=EPS)
+
+
+HUGE = torch.finfo(torch.float64).max
+
+
+@pytest.mark.parametrize(
+    ("value_scale", "value_offset", "feature_scale"),
+    [
+        (1e300, 0.0, 1.0),  # (A − mean A)² overflows
+        (0.2 * HUGE, 0.5 * HUGE, 1.0),  # A − mean A itself overflows
+        (1.0, 0.0, 1e300),  # φφᵀ overflows
+        (1.0, 0.0, 0.3 * HUGE),  # Σ φ overflows
+        (1.0, 0.0, 1e-300),  # φφᵀ underflows: the features must not vanish
+        (1e300, 0.0, 1e300),
+    ],
+)
+def test_values_and_features_of_extreme_magnitude(value_scale, value_offset, feature_scale):
+    """The same weights as the problem at unit scale (the dual is invariant to the units of
+    φ, and at |A| ≫ 1 to the units of A up to η + 1 ≈ η), finite, both identities met."""
+    values, x = _problems(batch=2, n=200, scale=1.0)
+    values, features = values / values.abs().max(), x / x.abs().max()  # |A|, |φ| ≤ 1
+    reference = solve_dual(values, features, kl_bound=EPS)
+    sol = solve_dual(value_offset + value_scale * values, feature_scale * features, kl_bound=EPS)
+    _assert_identities(sol)
+    assert torch.isfinite(sol.eta).all() and torch.isfinite(sol.log_temperature).all()
+    if value_scale == 1.0:
+        assert torch.allclose(sol.weights, reference.weights, rtol=1e-6, atol=1e-12)

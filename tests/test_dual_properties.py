@@ -159,3 +159,47 @@ def test_shifting_the_values_by_a_constant_leaves_the_weights(problem, factor, s
     spread = (values.max(-1).values - values.min(-1).values).min()
     if spread > 1e-6 * abs(c):
         assert (sol.weights - shifted.weights).abs().sum(-1).max() < 1e-4
+
+
+@st.composite
+def extreme_problems(draw):
+    """Finite problems of any magnitude: values and features from 1e-300 to ~1e308, with
+    offsets up to half the largest float64 (so their differences overflow)."""
+    batch = draw(st.integers(1, 3))
+    n = draw(st.integers(2, 40))
+    dim = draw(st.integers(0, 3))
+    seed = draw(st.integers(0, 2**31 - 1))
+    huge = torch.finfo(torch.float64).max
+    value_scale = 10.0 ** draw(st.integers(-300, 306))
+    value_offset = draw(st.sampled_from([0.0, 0.5, -0.5])) * huge
+    feature_scale = 10.0 ** draw(st.integers(-300, 306))
+    feature_offset = draw(st.sampled_from([0.0, 0.5, -0.5])) * huge
+    explains = draw(st.booleans())
+    kl_bound = math.exp(draw(st.floats(math.log(1e-4), math.log(20.0))))
+
+    g = torch.Generator().manual_seed(seed)
+    f64 = {"dtype": torch.float64}
+    # randn/8 stays below 1 in magnitude here, so scale·randn/8 and the offsets cannot overflow
+    unit = (torch.randn(batch, n, generator=g, **f64) / 8).clamp(-1, 1)
+    values = value_offset + 0.25 * value_scale * unit
+    if dim == 0:
+        return values, None, kl_bound
+    x = (torch.randn(batch, n, dim, generator=g, **f64) / 8).clamp(-1, 1)
+    features = feature_offset + 0.25 * feature_scale * x
+    if explains:
+        features = torch.cat([features, values[..., None]], dim=-1)
+    return values, features, kl_bound
+
+
+@examples(40)
+@given(extreme_problems())
+def test_weights_are_a_finite_distribution_for_finite_inputs_of_any_magnitude(problem):
+    """Finite inputs, however large or small, give finite normalised weights with KL ≤ ε,
+    and where no fallback was taken both identities hold."""
+    values, features, kl_bound = problem
+    assert torch.isfinite(values).all()
+    sol = solve_dual(values, features, kl_bound=kl_bound)
+    _assert_valid(sol, values, kl_bound)
+    ok = ~sol.fallback
+    assert (sol.feature_error[ok] <= 1e-6).all()
+    assert ((sol.kl[ok & sol.bound_active] - kl_bound).abs() <= 1e-6).all()

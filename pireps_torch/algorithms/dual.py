@@ -25,6 +25,13 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from pireps_torch.validation import (
+    check_bool,
+    check_choice,
+    check_positive,
+    check_positive_int,
+)
+
 log = logging.getLogger(__name__)
 
 SOLVERS = ("newton", "lbfgs")
@@ -124,13 +131,18 @@ def _validate(
     values: torch.Tensor, features: torch.Tensor | None, kl_bound: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The inputs checked and in float64: values (B, N), features (B, N, d) (d = 0 for None)."""
+    for name, x in (("values", values), ("features", features)):
+        if x is None and name == "features":
+            continue
+        if not isinstance(x, torch.Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+        if x.is_complex() or x.dtype == torch.bool:
+            raise TypeError(f"{name} must be a real tensor (float or int), got dtype {x.dtype}")
     if values.ndim != 2:
         raise ValueError(f"values must have shape (B, N), got {tuple(values.shape)}")
     batch, n = values.shape
     if n < 2:
         raise ValueError(f"the dual needs at least 2 samples, got N = {n}")
-    if not kl_bound > 0:
-        raise ValueError(f"kl_bound must be > 0, got {kl_bound}")
     values = values.to(torch.float64)
     bad = ~_all_finite(values)
     if bad.any():
@@ -153,6 +165,7 @@ def _prepare(
 ) -> _Problem:
     """The scale-free problems of checked float64 inputs (`_validate`)."""
     batch, n = values.shape
+    values, unit = _normalised_values(values)
     centred, cov = _centre(features, overwrite)
     feature_std = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()
     # The design rows [φ, Ā, 1] are filled in place: φ straight from the whitening product
@@ -183,10 +196,43 @@ def _prepare(
     # round-off level would otherwise be blown up to unit spread and weigh noise.
     noise_floor = 32 * torch.finfo(torch.float64).eps * math.sqrt(phi.shape[-1] + 1) * spread
     degenerate = ~(scale > torch.clamp(noise_floor, min=1e-300))
-    scale = torch.where(degenerate, torch.ones_like(scale), scale)
     design[..., k] = torch.where(degenerate[:, None], 0.0, (residual - top) / scale[:, None])
     design[..., k + 1] = 1.0
+    scale = torch.where(degenerate, torch.ones_like(scale), _times_power_of_two(scale, unit))
     return _Problem(design[..., k], scale, design[..., :k], centred, feature_std, kl_bound, design)
+
+
+# Values or features beyond this magnitude are scaled by a power of two first (exact), so
+# that their squares and differences cannot overflow.
+_HUGE = 2.0**500
+
+
+def _exponent(magnitude: torch.Tensor) -> torch.Tensor:
+    """The integer e with magnitude = m 2^e, m in [0.5, 1) (0 where magnitude is 0)."""
+    return torch.frexp(magnitude).exponent.to(torch.int64)
+
+
+def _times_power_of_two(x: torch.Tensor, exponent: torch.Tensor) -> torch.Tensor:
+    """x 2^exponent, exact unless it under- or overflows; in two halves, so 2^1024 is never
+    formed (it overflows where x 2^1024 need not)."""
+    half = exponent // 2
+    return torch.ldexp(torch.ldexp(x, half), exponent - half)
+
+
+def _normalised_values(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The values scaled by 2^-e into (-1, 1) where they are huge (e = 0 elsewhere), and e.
+
+    At |A| ~ 1e308 the differences A − mean A and the squares of the standard deviation
+    overflow. The scale-free problem only needs A up to a factor (s absorbs it), so those
+    problems are solved on A 2^-e and s is multiplied back: the same numbers as without
+    the factor, where nothing overflows.
+    """
+    magnitude = values.abs().amax(dim=-1)
+    huge = magnitude > _HUGE
+    exponent = torch.where(huge, _exponent(magnitude), 0)
+    if bool(huge.any()):
+        values = _times_power_of_two(values, -exponent[:, None])
+    return values, exponent
 
 
 # A feature whose first-pass mean leaves its centred samples with a mean above this many of
@@ -207,11 +253,25 @@ def _centre(features: torch.Tensor, overwrite: bool) -> tuple[torch.Tensor, torc
     """
     n = features.shape[-2]
     mean = features.mean(dim=-2, keepdim=True)
+    if not bool(torch.isfinite(mean).all()):  # the sum overflowed: features of ~1e305
+        features = _normalised_columns(features, ~torch.isfinite(mean).all(dim=-1).flatten())
+        overwrite = True  # a fresh copy now
+        mean = features.mean(dim=-2, keepdim=True)
     # In place when the caller gives up its features (the largest input: 0.8 GB at N = 1e5).
     centred = features.sub_(mean) if overwrite else features - mean
     cov = centred.transpose(-1, -2) @ centred / n  # (B, d, d)
     if centred.shape[-1] == 0:
         return centred, cov
+    # Squares that overflow (features of ~1e160) or underflow (spreads of ~1e-160, which
+    # would leave a real feature looking constant): those problems' columns are scaled by
+    # powers of two (exact; the weights do not depend on the features' units).
+    diag = torch.diagonal(cov, dim1=-2, dim2=-1)
+    odd = ~torch.isfinite(cov).flatten(1).all(dim=-1) | (diag < 1 / _HUGE).any(dim=-1)
+    if bool(odd.any()):
+        scaled = _normalised_columns(centred, odd)
+        if scaled is not centred:
+            centred = scaled
+            cov = centred.transpose(-1, -2) @ centred / n
     rest = centred.mean(dim=-2, keepdim=True)  # what the first pass left, (B, 1, d)
     rms = torch.diagonal(cov, dim1=-2, dim2=-1).clamp_min(0).sqrt()[:, None, :]
     again = rest.abs() > _RECENTRE * rms
@@ -220,6 +280,20 @@ def _centre(features: torch.Tensor, overwrite: bool) -> tuple[torch.Tensor, torc
         centred[redo] -= torch.where(again[redo], rest[redo], torch.zeros_like(rest[redo]))
         cov[redo] = centred[redo].transpose(-1, -2) @ centred[redo] / n
     return centred, cov
+
+
+def _normalised_columns(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """x (B, N, d) with the columns of the problems ``rows`` (B,) whose magnitude is outside
+    [1/_HUGE, _HUGE] scaled by a power of two to magnitude in [0.5, 1); x itself if none is."""
+    index = rows.nonzero().squeeze(-1)
+    magnitude = x[index].abs().amax(dim=-2)  # (b, d)
+    out_of_range = (magnitude > _HUGE) | ((magnitude < 1 / _HUGE) & (magnitude > 0))
+    if not bool(out_of_range.any()):
+        return x
+    exponent = torch.where(out_of_range, _exponent(magnitude), 0)
+    x = x.clone()
+    x[index] = _times_power_of_two(x[index], -exponent[:, None, :])
+    return x
 
 
 def _all_finite(x: torch.Tensor) -> torch.Tensor:
@@ -527,8 +601,12 @@ def solve_dual(
     Returns:
         A `DualSolution` (all float64).
     """
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    check_choice("solver", solver, SOLVERS)
+    check_positive("kl_bound", kl_bound)
+    check_positive_int("max_iterations", max_iterations)
+    check_positive("tolerance", tolerance)
+    check_positive("check_tolerance", check_tolerance)
+    check_bool("overwrite_features", overwrite_features)
     values, features = _validate(values, features, kl_bound)
     batch, n = values.shape
     # Prepared and solved in blocks of about _GROUP_ELEMENTS values (all 70 steps at once
@@ -588,7 +666,9 @@ def _solve_block(
         beta = beta.index_put((failed,), _solve_temperature(p.select(failed)))
         weights, kl, feature_error = _check(p, theta, beta)
         active = beta > p.beta_min + 1e-9
-    eta = p.scale * beta.exp()
+    # s e^β overflows only for values of magnitude ~1e308; η then saturates at the largest
+    # float64 (β, `log_temperature`, stays exact).
+    eta = (p.scale * beta.exp()).clamp(max=torch.finfo(torch.float64).max)
     eta = torch.where(active & (eta > _INACTIVE_ETA), eta, torch.zeros_like(eta))
     return DualSolution(weights, eta, kl, feature_error, iterations, fallback, active, beta)
 
