@@ -8,8 +8,8 @@ from fractions import Fraction
 import pytest
 import torch
 
-from pireps_torch.algorithms import dual as dual_module
-from pireps_torch.algorithms.dual import _all_finite, solve_dual
+from pireps_torch.algorithms.dual import blocks, problem, solve_dual
+from pireps_torch.algorithms.dual import objective as dual_objective
 from pireps_torch.algorithms.features import quadratic_features, state_features
 
 EPS = 0.9
@@ -164,9 +164,9 @@ def test_the_finite_check_names_exactly_the_bad_problems():
     with pytest.raises(ValueError, match="features contain NaN or Inf in problems \\[2\\]"):
         solve_dual(values, features, kl_bound=EPS)
     huge = torch.full((3, 4), 1e308, dtype=torch.float64)
-    assert _all_finite(huge).all() and not torch.isfinite(huge.sum(-1)).any()
+    assert problem.all_finite(huge).all() and not torch.isfinite(huge.sum(-1)).any()
     huge[1, 2] = float("inf")
-    assert _all_finite(huge).tolist() == [True, False, True]
+    assert problem.all_finite(huge).tolist() == [True, False, True]
 
 
 def test_bad_arguments():
@@ -181,13 +181,13 @@ def test_bad_arguments():
 
 def test_closed_form_derivatives_match_autograd():
     values, x = _problems(batch=2, n=200)
-    p = dual_module._prepare(values, state_features(x), EPS)
+    p = problem.prepare(values, state_features(x), EPS)
     k = p.phi.shape[-1]
     theta = 0.1 * torch.randn(2, k, dtype=torch.float64)
     beta = torch.tensor([-0.7, 0.4], dtype=torch.float64)
-    grad, hess, _, _ = dual_module._derivatives(p, theta, beta)
+    grad, hess, _, _ = dual_objective.derivatives(p, theta, beta)
     for b in range(2):
-        sub = dual_module._Problem(
+        sub = problem.Problem(
             p.abar[b : b + 1],
             p.scale[b : b + 1],
             p.phi[b : b + 1],
@@ -197,7 +197,7 @@ def test_closed_form_derivatives_match_autograd():
         )
 
         def objective(v, sub=sub):
-            return dual_module._objective(sub, v[None, :k], v[k:]).sum()
+            return dual_objective.objective(sub, v[None, :k], v[k:]).sum()
 
         v = torch.cat([theta[b], beta[b : b + 1]])
         auto_grad = torch.autograd.functional.jacobian(objective, v)
@@ -229,17 +229,17 @@ def test_dual_value_matches_the_paper_form_at_the_optimum():
 
 
 def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypatch):
-    # From _SUBSAMPLE_FROM samples on, Newton starts from each problem's solution on a
+    # From blocks.SUBSAMPLE_FROM samples on, Newton starts from each problem's solution on a
     # strided subset; the result must be the same optimum as the cold start, in fewer
     # full-size iterations. Eight problems make two blocks of six and two, each warm-started
     # from its own subset solve.
-    assert dual_module._GROUP_ELEMENTS // 40_000 == 6
+    assert blocks.GROUP_ELEMENTS // 40_000 == 6
     values, x = _problems(batch=8, n=40_000, dim=3)
     features = quadratic_features(x)
     warm = solve_dual(values, features, kl_bound=EPS)
     _assert_identities(warm)
     assert _feature_residual(warm, features).max() <= 1e-6
-    monkeypatch.setattr(dual_module, "_SUBSAMPLE_FROM", 10**9)  # the cold path
+    monkeypatch.setattr(blocks, "SUBSAMPLE_FROM", 10**9)  # the cold path
     cold = solve_dual(values, features, kl_bound=EPS)
     _assert_identities(cold)
     torch.testing.assert_close(warm.weights, cold.weights, rtol=1e-5, atol=1e-12)
@@ -260,20 +260,20 @@ def test_overwrite_features_centres_in_place_and_changes_nothing_else():
 
 
 def test_blocks_of_problems_give_the_one_block_solution(monkeypatch, caplog):
-    """solve_dual prepares and solves ~_GROUP_ELEMENTS values at a time; the blocks are
+    """solve_dual prepares and solves ~blocks.GROUP_ELEMENTS values at a time; the blocks are
     independent problems, so splitting them changes nothing, and a failure is reported
     once for the whole batch."""
     values, x = _problems(batch=5)
     features = state_features(x)
     whole = solve_dual(values, features, kl_bound=EPS)
-    monkeypatch.setattr(dual_module, "_GROUP_ELEMENTS", 2 * values.shape[1])  # blocks 2, 2, 1
+    monkeypatch.setattr(blocks, "GROUP_ELEMENTS", 2 * values.shape[1])  # blocks 2, 2, 1
     split = solve_dual(values, features, kl_bound=EPS)
     for name in ("weights", "eta", "kl", "feature_error", "log_temperature"):
         torch.testing.assert_close(
             getattr(split, name), getattr(whole, name), rtol=1e-12, atol=1e-15
         )
     assert torch.equal(split.iterations, whole.iterations)
-    with caplog.at_level("WARNING", logger=dual_module.__name__):
+    with caplog.at_level("WARNING", logger="pireps_torch.algorithms.dual"):
         failed = solve_dual(values, features, kl_bound=EPS, max_iterations=1)
     assert failed.fallback.all()
     assert [r.getMessage() for r in caplog.records] == [

@@ -1,0 +1,207 @@
+"""`solve_dual`: the arguments checked, the problems prepared and solved in blocks, large N
+warm-started from a subsample, failures given the fallback weights (ALGORITHM.md §2 step 4)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import fields
+
+import torch
+
+from pireps_torch.algorithms.dual.lbfgs import solve_lbfgs
+from pireps_torch.algorithms.dual.newton import solve_newton
+from pireps_torch.algorithms.dual.objective import check_identities, logits, weights_and_kl
+from pireps_torch.algorithms.dual.problem import (
+    BETA_MAX,
+    DualSolution,
+    Problem,
+    prepare,
+    validate,
+)
+from pireps_torch.validation import (
+    check_bool,
+    check_choice,
+    check_positive,
+    check_positive_int,
+)
+
+# The package's name, where solve_dual's warnings always came from.
+log = logging.getLogger("pireps_torch.algorithms.dual")
+
+SOLVERS = ("newton", "lbfgs")
+
+# η below this counts as zero: the KL bound is inactive (the temperature is 1 to 1e-8).
+_INACTIVE_ETA = 1e-8
+
+
+# The batched Newton solver takes the problems in groups of about this many values (B × N).
+GROUP_ELEMENTS = 2**18
+
+
+# From this many samples on, Newton first solves each problem on an evenly strided subset of
+# SUBSAMPLE samples, in the full problem's own scale-free coordinates, and starts the full
+# solve there: a few full-size iterations instead of 30-50 (the iteration count grows with
+# N, docs/performance.md). Smaller N (every default run) is solved exactly as before.
+SUBSAMPLE_FROM = 32_768
+
+
+SUBSAMPLE = 8_192
+
+
+def solve_dual(
+    values: torch.Tensor,
+    features: torch.Tensor | None,
+    *,
+    kl_bound: float,
+    solver: str = "newton",
+    max_iterations: int = 200,
+    tolerance: float = 1e-8,
+    check_tolerance: float = 1e-6,
+    overwrite_features: bool = False,
+) -> DualSolution:
+    """Solve B independent PI-REPS duals and return their weights (ALGORITHM.md §2 step 4).
+
+    Args:
+        values: A, shape (B, N): path values (rewards/λ minus log-ratio to come).
+        features: φ, shape (B, N, d), or None for the "no features" variant (θ ≡ 0).
+        kl_bound: ε > 0.
+        solver: "newton" (batched damped Newton, closed-form Hessian) or "lbfgs"
+            (torch.optim.LBFGS per problem, strong Wolfe).
+        max_iterations: iteration budget per problem.
+        tolerance: the solver's stopping test on both identities (whitened feature units).
+        check_tolerance: the identity check after solving; a problem that fails it (or is
+            not finite) takes the fallback weights (θ = 0, η from a 1-D search).
+        overwrite_features: let the solver centre ``features`` in place (float64 features
+            are then left centred: their mean over the samples subtracted). Saves a copy
+            of the largest input, 0.8 GB at 70 × 10⁵ × 14; the result is the same.
+
+    Returns:
+        A `DualSolution` (all float64).
+    """
+    check_choice("solver", solver, SOLVERS)
+    check_positive("kl_bound", kl_bound)
+    check_positive_int("max_iterations", max_iterations)
+    check_positive("tolerance", tolerance)
+    check_positive("check_tolerance", check_tolerance)
+    check_bool("overwrite_features", overwrite_features)
+    values, features = validate(values, features, kl_bound)
+    batch, n = values.shape
+    # Prepared and solved in blocks of about GROUP_ELEMENTS values (all 70 steps at once
+    # at N = 800): at large N a block's design rows (~25 MB) stay in cache and their memory
+    # is reused from block to block, where one design for all problems (0.9 GB at 70 × 10⁵)
+    # would be paged in fresh and streamed from DRAM in every pass.
+    size = max(1, GROUP_ELEMENTS // n)
+    blocks = [
+        _solve_block(
+            values[i : i + size],
+            features[i : i + size],
+            kl_bound,
+            solver,
+            max_iterations,
+            tolerance,
+            check_tolerance,
+            overwrite_features,
+        )
+        for i in range(0, batch, size)
+    ]
+    solution = DualSolution(
+        *(torch.cat([getattr(b, f.name) for b in blocks]) for f in fields(DualSolution))
+    )
+    if solution.fallback.any():
+        log.warning(
+            "dual: %d of %d problems failed the identity check; using the θ = 0 fallback",
+            int(solution.fallback.sum()),
+            batch,
+        )
+    return solution
+
+
+def _solve_block(
+    values: torch.Tensor,
+    features: torch.Tensor,
+    kl_bound: float,
+    solver: str,
+    max_iterations: int,
+    tolerance: float,
+    check_tolerance: float,
+    overwrite: bool,
+) -> DualSolution:
+    """`solve_dual` for one block of problems, from checked inputs, without logging."""
+    p = prepare(values, features, kl_bound, overwrite)
+    batch = p.abar.shape[0]
+    # Start every problem at β = 0: a temperature of one std of the residual values, where
+    # the weights are smooth and the Hessian well conditioned. (Warm starts from the last
+    # iteration were measured to hurt: a slightly too cold start puts all weight on a few
+    # samples, where Cov_w(φ) is singular and the problem is nearly flat.)
+    beta0 = p.phi.new_zeros(batch)
+
+    zeros = p.phi.new_zeros(batch, p.phi.shape[-1])
+    if p.phi.shape[-1] == 0:
+        beta = solve_temperature(p)
+        theta, iterations = zeros, torch.zeros(batch, dtype=torch.long, device=zeros.device)
+    elif solver == "newton":
+        theta, beta, iterations = _solve_warm_started(p, beta0, max_iterations, tolerance)
+    else:
+        theta, beta, iterations = solve_lbfgs(p, beta0, max_iterations, tolerance)
+
+    weights, kl, feature_error = check_identities(p, theta, beta)
+    active = beta > p.beta_min + 1e-9
+    ok = torch.isfinite(weights).all(dim=-1) & (feature_error <= check_tolerance)
+    ok &= torch.where(
+        active, (kl - kl_bound).abs() <= check_tolerance, kl <= kl_bound + check_tolerance
+    )
+    fallback = ~ok
+    if fallback.any():
+        # The 1-D search runs on the failed problems only: they are rare.
+        failed = fallback.nonzero().squeeze(-1)
+        theta = torch.where(fallback[:, None], zeros, theta)
+        beta = beta.index_put((failed,), solve_temperature(p.select(failed)))
+        weights, kl, feature_error = check_identities(p, theta, beta)
+        active = beta > p.beta_min + 1e-9
+    # s e^β overflows only for values of magnitude ~1e308; η then saturates at the largest
+    # float64 (β, `log_temperature`, stays exact).
+    eta = (p.scale * beta.exp()).clamp(max=torch.finfo(torch.float64).max)
+    eta = torch.where(active & (eta > _INACTIVE_ETA), eta, torch.zeros_like(eta))
+    return DualSolution(weights, eta, kl, feature_error, iterations, fallback, active, beta)
+
+
+def _solve_warm_started(p: Problem, beta0: torch.Tensor, max_iterations: int, tolerance: float):
+    """Newton on one block of problems (`solve_dual` passes about GROUP_ELEMENTS values at
+    a time, so an iteration's (problems × N) temporaries stay in cache at large N).
+
+    From SUBSAMPLE_FROM samples on, every problem is first solved on an evenly strided
+    subset (`Problem.samples`) and the full solve starts there; a problem the warm start
+    leaves unconverged is solved again cold.
+    """
+    num = p.abar.shape[1]
+    if num < SUBSAMPLE_FROM:
+        theta, beta, count, _ = solve_newton(p, beta0, max_iterations, tolerance)
+        return theta, beta, count
+    subset = torch.arange(0, num, num // SUBSAMPLE, device=p.abar.device)
+    theta0, start, _, _ = solve_newton(p.samples(subset), beta0, max_iterations, tolerance)
+    theta, beta, count, ok = solve_newton(p, start, max_iterations, tolerance, theta0)
+    if not ok.all():  # rare: solve those again from the cold start
+        redo = (~ok).nonzero().squeeze(-1)
+        t2, b2, c2, _ = solve_newton(p.select(redo), beta0[redo], max_iterations, tolerance)
+        theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
+        count = count.index_put((redo,), count[redo] + c2)
+    return theta, beta, count
+
+
+def solve_temperature(p: Problem, iterations: int = 80) -> torch.Tensor:
+    """β with KL(softmax(Ā/ν)) = ε at θ = 0 by bisection (the "no features" dual).
+
+    Always feasible: KL falls monotonically from its value at η = 0 to 0 as ν grows; where
+    even η = 0 stays within the bound, η = 0 (β at its floor) is the solution.
+    """
+    lo = p.beta_min.clone()
+    hi = torch.full_like(lo, BETA_MAX)
+    zeros = p.phi.new_zeros(p.phi.shape[0], p.phi.shape[-1])
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        _, kl = weights_and_kl(logits(p, zeros, mid)[0])
+        too_greedy = kl > p.kl_bound
+        lo = torch.where(too_greedy, mid, lo)
+        hi = torch.where(too_greedy, hi, mid)
+    _, kl_floor = weights_and_kl(logits(p, zeros, p.beta_min)[0])
+    return torch.where(kl_floor <= p.kl_bound, p.beta_min, hi)
