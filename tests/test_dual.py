@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import pytest
 import torch
 
-from pireps_torch.algorithms import dual as dual_module
-from pireps_torch.algorithms.dual import _all_finite, solve_dual
+from pireps_torch.algorithms.dual import blocks, problem, solve_dual
+from pireps_torch.algorithms.dual import objective as dual_objective
 from pireps_torch.algorithms.features import quadratic_features, state_features
 
 EPS = 0.9
@@ -27,7 +28,9 @@ def _problems(batch=6, n=800, dim=4, scale=1e3, seed=0, residual=0.3):
 
 def _assert_identities(sol, eps=EPS, tol=1e-6):
     assert torch.isfinite(sol.weights).all()
-    assert torch.allclose(sol.weights.sum(-1), torch.ones(sol.weights.shape[0], dtype=torch.float64))
+    assert torch.allclose(
+        sol.weights.sum(-1), torch.ones(sol.weights.shape[0], dtype=torch.float64)
+    )
     assert not sol.fallback.any()
     assert (sol.feature_error <= tol).all(), sol.feature_error
     active = sol.bound_active
@@ -161,9 +164,9 @@ def test_the_finite_check_names_exactly_the_bad_problems():
     with pytest.raises(ValueError, match="features contain NaN or Inf in problems \\[2\\]"):
         solve_dual(values, features, kl_bound=EPS)
     huge = torch.full((3, 4), 1e308, dtype=torch.float64)
-    assert _all_finite(huge).all() and not torch.isfinite(huge.sum(-1)).any()
+    assert problem.all_finite(huge).all() and not torch.isfinite(huge.sum(-1)).any()
     huge[1, 2] = float("inf")
-    assert _all_finite(huge).tolist() == [True, False, True]
+    assert problem.all_finite(huge).tolist() == [True, False, True]
 
 
 def test_bad_arguments():
@@ -178,19 +181,23 @@ def test_bad_arguments():
 
 def test_closed_form_derivatives_match_autograd():
     values, x = _problems(batch=2, n=200)
-    p = dual_module._prepare(values, state_features(x), EPS)
+    p = problem.prepare(values, state_features(x), EPS)
     k = p.phi.shape[-1]
     theta = 0.1 * torch.randn(2, k, dtype=torch.float64)
     beta = torch.tensor([-0.7, 0.4], dtype=torch.float64)
-    grad, hess, _, _ = dual_module._derivatives(p, theta, beta)
+    grad, hess, _, _ = dual_objective.derivatives(p, theta, beta)
     for b in range(2):
-        sub = dual_module._Problem(
-            p.abar[b : b + 1], p.scale[b : b + 1], p.phi[b : b + 1], p.centred[b : b + 1],
-            p.feature_std[b : b + 1], EPS,
+        sub = problem.Problem(
+            p.abar[b : b + 1],
+            p.scale[b : b + 1],
+            p.phi[b : b + 1],
+            p.centred[b : b + 1],
+            p.feature_std[b : b + 1],
+            EPS,
         )
 
-        def objective(v):
-            return dual_module._objective(sub, v[None, :k], v[k:]).sum()
+        def objective(v, sub=sub):
+            return dual_objective.objective(sub, v[None, :k], v[k:]).sum()
 
         v = torch.cat([theta[b], beta[b : b + 1]])
         auto_grad = torch.autograd.functional.jacobian(objective, v)
@@ -222,17 +229,17 @@ def test_dual_value_matches_the_paper_form_at_the_optimum():
 
 
 def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypatch):
-    # From _SUBSAMPLE_FROM samples on, Newton starts from each problem's solution on a
+    # From blocks.SUBSAMPLE_FROM samples on, Newton starts from each problem's solution on a
     # strided subset; the result must be the same optimum as the cold start, in fewer
     # full-size iterations. Eight problems make two blocks of six and two, each warm-started
     # from its own subset solve.
-    assert dual_module._GROUP_ELEMENTS // 40_000 == 6
+    assert blocks.GROUP_ELEMENTS // 40_000 == 6
     values, x = _problems(batch=8, n=40_000, dim=3)
     features = quadratic_features(x)
     warm = solve_dual(values, features, kl_bound=EPS)
     _assert_identities(warm)
     assert _feature_residual(warm, features).max() <= 1e-6
-    monkeypatch.setattr(dual_module, "_SUBSAMPLE_FROM", 10**9)  # the cold path
+    monkeypatch.setattr(blocks, "SUBSAMPLE_FROM", 10**9)  # the cold path
     cold = solve_dual(values, features, kl_bound=EPS)
     _assert_identities(cold)
     torch.testing.assert_close(warm.weights, cold.weights, rtol=1e-5, atol=1e-12)
@@ -253,20 +260,113 @@ def test_overwrite_features_centres_in_place_and_changes_nothing_else():
 
 
 def test_blocks_of_problems_give_the_one_block_solution(monkeypatch, caplog):
-    """solve_dual prepares and solves ~_GROUP_ELEMENTS values at a time; the blocks are
+    """solve_dual prepares and solves ~blocks.GROUP_ELEMENTS values at a time; the blocks are
     independent problems, so splitting them changes nothing, and a failure is reported
     once for the whole batch."""
     values, x = _problems(batch=5)
     features = state_features(x)
     whole = solve_dual(values, features, kl_bound=EPS)
-    monkeypatch.setattr(dual_module, "_GROUP_ELEMENTS", 2 * values.shape[1])  # blocks 2, 2, 1
+    monkeypatch.setattr(blocks, "GROUP_ELEMENTS", 2 * values.shape[1])  # blocks 2, 2, 1
     split = solve_dual(values, features, kl_bound=EPS)
     for name in ("weights", "eta", "kl", "feature_error", "log_temperature"):
-        torch.testing.assert_close(getattr(split, name), getattr(whole, name), rtol=1e-12, atol=1e-15)
+        torch.testing.assert_close(
+            getattr(split, name), getattr(whole, name), rtol=1e-12, atol=1e-15
+        )
     assert torch.equal(split.iterations, whole.iterations)
-    with caplog.at_level("WARNING", logger=dual_module.__name__):
+    with caplog.at_level("WARNING", logger="pireps_torch.algorithms.dual"):
         failed = solve_dual(values, features, kl_bound=EPS, max_iterations=1)
     assert failed.fallback.all()
     assert [r.getMessage() for r in caplog.records] == [
         "dual: 5 of 5 problems failed the identity check; using the θ = 0 fallback"
     ]
+
+
+def test_the_weights_ignore_the_order_with_large_offsets():
+    """Values at −1e12 that differ by 1e-3, and a feature at −1e13 that explains them up to
+    its rounding: the computed means carry order-dependent ulps of the offsets, which the
+    centring and the residual must not pass on to the weights."""
+    g = torch.Generator().manual_seed(3)
+    values = -1e12 + 1e-3 * torch.randn(1, 5, generator=g, dtype=torch.float64)
+    features = torch.stack(
+        [10 * torch.randn(1, 5, generator=g, dtype=torch.float64), 10 * values], -1
+    )
+    sol = solve_dual(values, features, kl_bound=1.0)
+    for seed in range(20):
+        perm = torch.randperm(5, generator=torch.Generator().manual_seed(seed))
+        permuted = solve_dual(values[:, perm], features[:, perm], kl_bound=1.0)
+        assert torch.equal(sol.fallback, permuted.fallback)
+        assert (sol.weights[:, perm] - permuted.weights).abs().sum() < 1e-9
+    # The feature identity in exact rational arithmetic, in units of the feature's std.
+    w = [Fraction(x) for x in sol.weights[0].tolist()]
+    for j in range(2):
+        column = [Fraction(x) for x in features[0, :, j].tolist()]
+        mean = sum(column) / len(column)
+        std = math.sqrt(float(sum((x - mean) ** 2 for x in column) / len(column)))
+        assert (
+            abs(float(sum(wi * (x - mean) for wi, x in zip(w, column, strict=True)))) < 1e-6 * std
+        )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"kl_bound": math.inf}, "kl_bound must be a finite number > 0, got inf"),
+        ({"kl_bound": math.nan}, "kl_bound must be a finite number > 0, got nan"),
+        ({"kl_bound": 0.0}, "kl_bound must be a finite number > 0, got 0.0"),
+        ({"kl_bound": True}, "kl_bound must be a finite number > 0, got True"),
+        ({"max_iterations": -1}, "max_iterations must be an integer >= 1, got -1"),
+        ({"max_iterations": 0}, "max_iterations must be an integer >= 1, got 0"),
+        ({"max_iterations": 10.0}, "max_iterations must be an integer >= 1, got 10.0"),
+        ({"tolerance": math.nan}, "tolerance must be a finite number > 0, got nan"),
+        ({"tolerance": -1e-8}, "tolerance must be a finite number > 0, got -1e-08"),
+        ({"check_tolerance": math.inf}, "check_tolerance must be a finite number > 0, got inf"),
+        ({"check_tolerance": math.nan}, "check_tolerance must be a finite number > 0, got nan"),
+        ({"solver": "adam"}, "solver must be one of 'newton', 'lbfgs'; got 'adam'"),
+        ({"overwrite_features": 1}, "overwrite_features must be true or false, got 1"),
+    ],
+)
+def test_bad_arguments_are_refused_by_name(kwargs, message):
+    values, x = _problems(batch=1, n=20)
+    arguments = {"kl_bound": EPS, **kwargs}
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        solve_dual(values, state_features(x), **arguments)
+
+
+@pytest.mark.parametrize(
+    ("values", "features", "message"),
+    [
+        ([[1.0, 2.0]], None, "values must be a torch.Tensor, got list"),
+        (torch.ones(1, 3, dtype=torch.complex128), None, "values must be a real tensor"),
+        (torch.ones(1, 3), torch.ones(1, 3, 1, dtype=torch.bool), "features must be a real tensor"),
+    ],
+)
+def test_inputs_that_are_not_real_tensors_are_refused(values, features, message):
+    with pytest.raises(TypeError, match=message):
+        solve_dual(values, features, kl_bound=EPS)
+
+
+HUGE = torch.finfo(torch.float64).max
+
+
+@pytest.mark.parametrize(
+    ("value_scale", "value_offset", "feature_scale"),
+    [
+        (1e300, 0.0, 1.0),  # (A − mean A)² overflows
+        (0.2 * HUGE, 0.5 * HUGE, 1.0),  # A − mean A itself overflows
+        (1.0, 0.0, 1e300),  # φφᵀ overflows
+        (1.0, 0.0, 0.3 * HUGE),  # Σ φ overflows
+        (1.0, 0.0, 1e-300),  # φφᵀ underflows: the features must not vanish
+        (1e300, 0.0, 1e300),
+    ],
+)
+def test_values_and_features_of_extreme_magnitude(value_scale, value_offset, feature_scale):
+    """The same weights as the problem at unit scale (the dual is invariant to the units of
+    φ, and at |A| ≫ 1 to the units of A up to η + 1 ≈ η), finite, both identities met."""
+    values, x = _problems(batch=2, n=200, scale=1.0)
+    values, features = values / values.abs().max(), x / x.abs().max()  # |A|, |φ| ≤ 1
+    reference = solve_dual(values, features, kl_bound=EPS)
+    sol = solve_dual(value_offset + value_scale * values, feature_scale * features, kl_bound=EPS)
+    _assert_identities(sol)
+    assert torch.isfinite(sol.eta).all() and torch.isfinite(sol.log_temperature).all()
+    if value_scale == 1.0:
+        assert torch.allclose(sol.weights, reference.weights, rtol=1e-6, atol=1e-12)

@@ -3,8 +3,9 @@ are a finite probability vector within the KL bound.
 
 Hypothesis draws random, degenerate (ties, constant values, constant or duplicated
 features, fewer samples than features, one outlier) and badly scaled (|A| from 1e-12 to 1e12,
-offsets up to 1e12, features from 1e-8 to 1e8) problems. Examples are derandomised, so a
-failure reproduces on every run, and nothing is written to a `.hypothesis` database.
+offsets up to 1e12, features from 1e-8 to 1e8) problems. How many examples, and whether they are random, is the Hypothesis
+profile's (tests/conftest.py): by default derandomised, so a failure reproduces on every run;
+``HYPOTHESIS_PROFILE=wide`` searches 20 times as many random examples.
 """
 
 from __future__ import annotations
@@ -13,17 +14,19 @@ import math
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pireps_torch.algorithms.dual import solve_dual
 
-PROPERTY_SETTINGS = settings(
-    derandomize=True, database=None, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
 VALUE_KINDS = ("random", "quadratic", "ties", "constant", "outlier", "two_levels")
 FEATURE_KINDS = (
-    "none", "random", "constant_column", "duplicated_columns", "explains_values", "wide",
+    "none",
+    "random",
+    "constant_column",
+    "duplicated_columns",
+    "explains_values",
+    "wide",
 )
 
 
@@ -34,6 +37,11 @@ def _one_math_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+def examples(n: int) -> settings:
+    """n examples under the default profile, scaled with the profile's max_examples (100)."""
+    return settings(max_examples=max(1, n * settings.default.max_examples // 100))
 
 
 @st.composite
@@ -100,7 +108,7 @@ def _assert_valid(sol, values, kl_bound, tol=1e-6):
     assert torch.allclose(kl, sol.kl, atol=1e-8)
 
 
-@settings(PROPERTY_SETTINGS, max_examples=80)
+@examples(80)
 @given(dual_problems())
 def test_newton_weights_are_always_a_finite_distribution_within_the_bound(problem):
     """And where no fallback was taken, both identities hold: KL = ε if the bound is active
@@ -115,7 +123,7 @@ def test_newton_weights_are_always_a_finite_distribution_within_the_bound(proble
     assert (sol.kl[ok & ~sol.bound_active] <= kl_bound + 1e-6).all()
 
 
-@settings(PROPERTY_SETTINGS, max_examples=15)
+@examples(15)
 @given(dual_problems())
 def test_lbfgs_weights_are_always_a_finite_distribution_within_the_bound(problem):
     values, features, kl_bound = problem
@@ -123,7 +131,7 @@ def test_lbfgs_weights_are_always_a_finite_distribution_within_the_bound(problem
     _assert_valid(sol, values, kl_bound)
 
 
-@settings(PROPERTY_SETTINGS, max_examples=40)
+@examples(40)
 @given(dual_problems(), st.integers(0, 2**31 - 1))
 def test_the_weights_ignore_the_order_of_the_samples(problem, seed):
     """Permuting the samples permutes the weights (the dual is a function of the set)."""
@@ -138,7 +146,7 @@ def test_the_weights_ignore_the_order_of_the_samples(problem, seed):
     assert (sol.weights[:, perm] - permuted.weights).abs().sum(-1).max() < 1e-5
 
 
-@settings(PROPERTY_SETTINGS, max_examples=40)
+@examples(40)
 @given(dual_problems(), st.sampled_from([1e-3, 1.0, 1e3]), st.floats(-1e3, 1e3))
 def test_shifting_the_values_by_a_constant_leaves_the_weights(problem, factor, shift):
     """A and A + c give the same weights (log-sum-exp with the maximum taken out)."""
@@ -151,3 +159,47 @@ def test_shifting_the_values_by_a_constant_leaves_the_weights(problem, factor, s
     spread = (values.max(-1).values - values.min(-1).values).min()
     if spread > 1e-6 * abs(c):
         assert (sol.weights - shifted.weights).abs().sum(-1).max() < 1e-4
+
+
+@st.composite
+def extreme_problems(draw):
+    """Finite problems of any magnitude: values and features from 1e-300 to ~1e308, with
+    offsets up to half the largest float64 (so their differences overflow)."""
+    batch = draw(st.integers(1, 3))
+    n = draw(st.integers(2, 40))
+    dim = draw(st.integers(0, 3))
+    seed = draw(st.integers(0, 2**31 - 1))
+    huge = torch.finfo(torch.float64).max
+    value_scale = 10.0 ** draw(st.integers(-300, 306))
+    value_offset = draw(st.sampled_from([0.0, 0.5, -0.5])) * huge
+    feature_scale = 10.0 ** draw(st.integers(-300, 306))
+    feature_offset = draw(st.sampled_from([0.0, 0.5, -0.5])) * huge
+    explains = draw(st.booleans())
+    kl_bound = math.exp(draw(st.floats(math.log(1e-4), math.log(20.0))))
+
+    g = torch.Generator().manual_seed(seed)
+    f64 = {"dtype": torch.float64}
+    # randn/8 stays below 1 in magnitude here, so scale·randn/8 and the offsets cannot overflow
+    unit = (torch.randn(batch, n, generator=g, **f64) / 8).clamp(-1, 1)
+    values = value_offset + 0.25 * value_scale * unit
+    if dim == 0:
+        return values, None, kl_bound
+    x = (torch.randn(batch, n, dim, generator=g, **f64) / 8).clamp(-1, 1)
+    features = feature_offset + 0.25 * feature_scale * x
+    if explains:
+        features = torch.cat([features, values[..., None]], dim=-1)
+    return values, features, kl_bound
+
+
+@examples(40)
+@given(extreme_problems())
+def test_weights_are_a_finite_distribution_for_finite_inputs_of_any_magnitude(problem):
+    """Finite inputs, however large or small, give finite normalised weights with KL ≤ ε,
+    and where no fallback was taken both identities hold."""
+    values, features, kl_bound = problem
+    assert torch.isfinite(values).all()
+    sol = solve_dual(values, features, kl_bound=kl_bound)
+    _assert_valid(sol, values, kl_bound)
+    ok = ~sol.fallback
+    assert (sol.feature_error[ok] <= 1e-6).all()
+    assert ((sol.kl[ok & sol.bound_active] - kl_bound).abs() <= 1e-6).all()
