@@ -14,6 +14,7 @@ import pytest
 import torch
 from helpers import compose_config as _compose
 from hydra.core.override_parser.overrides_parser import OverridesParser
+from omegaconf import OmegaConf
 
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.render import figure_to_rgb, swing_up_figure, swing_up_image
@@ -49,7 +50,7 @@ def _sweep(experiment: str) -> dict[str, list[str]]:
 
 def test_there_is_a_quick_variant_of_every_figure():
     assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig4b", "fig4b_linear", "fig5"]
-    assert QUICK == [f"quick/{e}" for e in EXPERIMENTS]
+    assert sorted(QUICK) == [f"quick/{e}" for e in EXPERIMENTS]
 
 
 @pytest.mark.parametrize("experiment", EXPERIMENTS + QUICK)
@@ -58,7 +59,7 @@ def test_every_job_of_every_sweep_composes_and_builds(experiment):
     seeds = sweep.pop("seed")
     assert len(seeds) == (3 if experiment.startswith("quick/") else 10)
     for values in itertools.product(*sweep.values()):
-        overrides = [f"+experiment={experiment}", *(f"{k}={v}" for k, v in zip(sweep, values))]
+        overrides = [f"+experiment={experiment}", *(f"{k}={v}" for k, v in zip(sweep, values, strict=True))]
         cfg = _compose(*overrides, "seed=0")
         parts = build(cfg)
         assert cfg.progress is False
@@ -74,6 +75,69 @@ def test_the_sweeps_vary_what_the_figures_vary():
     assert _compose("+experiment=fig1a").iterations == 100
     noise_only = _compose("+experiment=fig3b", "policy.init_std=0.001")
     assert build(noise_only)["policy"].exploration_std.max() <= 1e-3 + 1e-12
+
+
+# The flat files these configs were before they extended a base (their keys, in order).
+PIREPS_FLAT = {
+    "_target_": "pireps_torch.algorithms.PIREPS", "num_samples": 800, "kl_bound": 0.9,
+    "weighting": "step", "use_features": True, "dual_solver": "newton", "dual_max_iterations": 200,
+    "dual_tolerance": 1e-8, "dual_check_tolerance": 1e-6,
+}
+# algorithm/pireps now declares every PIREPS argument; these are the constructor's defaults.
+PIREPS_DEFAULTS = {"entropy_loss_bound": None, "time_pooling": 0, "pool_covariance": True}
+DOUBLE_LINK_FLAT = {
+    "_target_": "pireps_torch.tasks.SwingUpTask", "num_links": 2, "dt": 0.066, "horizon": 70,
+    "torque_limit": 10.0, "friction": 0.025, "link_length": 1.0, "link_mass": 1.0, "inertia": "rod",
+    "integrator": "semi_implicit_euler", "substeps": 10, "noise_std": 0.7071067811865476,
+    "temperature": 1.0, "angle_weight": 10000.0, "velocity_weight": 0.0, "reward_steps": 20,
+    "initial_angle_spread": 0.05, "initial_velocity_spread": 0.1, "success_threshold": 0.15,
+    "clip_command": False, "compile": False, "dtype": "float64", "device": "cpu",
+}
+
+
+def _node(*overrides: str, key: str) -> list:
+    """The composed node ``key``, resolved, as (key, value) pairs in order."""
+    return list(OmegaConf.to_container(_compose(*overrides)[key], resolve=True).items())
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "own"),
+    [
+        ("pireps", {}),
+        ("pireps_pooled", {"time_pooling": 2}),
+        ("pireps_entropy", {"entropy_loss_bound": 0.05}),
+        ("pireps_beyond", {"entropy_loss_bound": 0.05, "time_pooling": 2}),
+        ("pireps_episode", {"weighting": "episode"}),
+        ("pireps_no_features", {"use_features": False}),
+    ],
+)
+def test_the_pireps_variants_are_the_base_plus_their_own_keys(algorithm, own):
+    expected = {**PIREPS_FLAT, **PIREPS_DEFAULTS, **own}
+    assert _node(f"algorithm={algorithm}", key="algorithm") == list(expected.items())
+
+
+def test_the_quad_link_is_the_double_link_with_four_links_and_20_nm():
+    expected = {**DOUBLE_LINK_FLAT, "num_links": 4, "torque_limit": 20.0}
+    assert _node("task=quad_link", key="task") == list(expected.items())
+    toolbox = dict(_node("task=quad_link_toolbox", key="task"))
+    assert (toolbox["num_links"], toolbox["dt"], toolbox["substeps"], toolbox["clip_command"]) == (4, 0.033, 330, True)
+
+
+@pytest.mark.parametrize("figure", EXPERIMENTS)
+def test_a_quick_experiment_is_the_full_one_with_3_seeds(figure):
+    """quick/<figure> = experiment/<figure> + the shared quick overlay (+ its own subset)."""
+    full, quick = _compose(f"+experiment={figure}", hydra=True), _compose(f"+experiment=quick/{figure}", hydra=True)
+    own = {"fig3b": {"iterations": 50}, "fig5": {"iterations": 100, "eval_every": 5}}.get(figure, {})
+    for key in ("task", "algorithm", "policy", "iterations", "eval_every", "progress", "seed"):
+        assert quick[key] == own.get(key, full[key]), key
+    assert quick.hydra.sweep.dir.startswith(f"multirun/quick/{figure}/")
+    assert full.hydra.sweep.dir.startswith(f"multirun/{figure}/")
+    full_sweep, quick_sweep = _sweep(figure), _sweep(f"quick/{figure}")
+    assert quick_sweep.pop("seed") == ["0", "1", "2"] and full_sweep.pop("seed") == [str(i) for i in range(10)]
+    if figure != "fig1b":  # the quick fig1b sweeps three curves instead (experiment/curve)
+        assert list(quick_sweep) == list(full_sweep)
+        for key, values in quick_sweep.items():
+            assert set(values) <= set(full_sweep[key]), key
 
 
 def _fake_sweep(root: Path) -> None:

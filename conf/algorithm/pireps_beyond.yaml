@@ -1,15 +1,9 @@
 # Step-based PI-REPS with two options beyond the paper (docs/beyond.md): a bound on the
 # entropy loss of the exploration per update, and a fit of each step's policy that pools
-# the weighted samples of the neighbouring steps. Keys are PIREPS's constructor arguments;
-# the dual is the paper's, its identities checked after every solve.
-_target_: pireps_torch.algorithms.PIREPS
-num_samples: 800          # N
-kl_bound: 0.9             # ε
-weighting: step           # step | episode
-use_features: true        # false: the "No features" baseline (θ ≡ 0)
-dual_solver: newton       # newton (batched, closed-form Hessian) | lbfgs (torch.optim.LBFGS per step)
-dual_max_iterations: 200
-dual_tolerance: 1.0e-08
-dual_check_tolerance: 1.0e-06
+# the weighted samples of the neighbouring steps. Everything else as algorithm/pireps; the
+# dual is the paper's, its identities checked after every solve.
+defaults:
+  - pireps
+  - _self_
 entropy_loss_bound: 0.05  # γ: H(N(0, Σ_t)) may fall by at most γ nats per update (null: off, the paper)
 time_pooling: 2           # h: step t is fitted to steps t−h … t+h, triangular kernel (0: the paper)

@@ -1,13 +1,6 @@
 # Step-based PI-REPS with a bound on the entropy loss of the exploration per update
-# (beyond the paper, docs/beyond.md). Keys are PIREPS's constructor arguments.
-_target_: pireps_torch.algorithms.PIREPS
-num_samples: 800          # N
-kl_bound: 0.9             # ε
-weighting: step           # step | episode
-use_features: true        # false: the "No features" baseline (θ ≡ 0)
-dual_solver: newton       # newton (batched, closed-form Hessian) | lbfgs (torch.optim.LBFGS per step)
-dual_max_iterations: 200
-dual_tolerance: 1.0e-08
-dual_check_tolerance: 1.0e-06
+# (beyond the paper, docs/beyond.md). Everything else as algorithm/pireps.
+defaults:
+  - pireps
+  - _self_
 entropy_loss_bound: 0.05  # γ: H(N(0, Σ_t)) may fall by at most γ nats per update (null: off, the paper)
-time_pooling: 0           # h > 0: step t is fitted to steps t−h … t+h (docs/beyond.md)

@@ -5,15 +5,14 @@
 # Run (6 jobs, one after another):  OMP_NUM_THREADS=1 pireps-train +experiment=beyond_default
 # The N = 2400 comparison of docs/beyond.md:  ... +experiment=beyond_default algorithm.num_samples=2400 iterations=300
 # Plot:  python tools/plot_experiment.py multirun/beyond_default/<date_time> --x both --out docs/figures/beyond_default
+defaults:
+  - base/sweep
+  - _self_
 iterations: 400
 eval_every: 10
-progress: false
 algorithm:
   num_samples: 800
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/beyond_default/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       algorithm: pireps,pireps_pooled

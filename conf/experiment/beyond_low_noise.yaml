@@ -4,17 +4,16 @@
 # algorithm=pireps_beyond on the same seeds, N and iterations.
 # Run (6 jobs, one after another):  OMP_NUM_THREADS=1 pireps-train +experiment=beyond_low_noise
 # Plot:  python tools/plot_experiment.py multirun/beyond_low_noise/<date_time> --x both --out docs/figures/beyond_low_noise
+defaults:
+  - base/sweep
+  - _self_
 iterations: 300
 eval_every: 10
-progress: false
 task:
   noise_std: 0.05
 algorithm:
   num_samples: 800
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/beyond_low_noise/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       algorithm: pireps,pireps_beyond

@@ -4,13 +4,12 @@
 # Full protocol (4 methods × 10 seeds × 100 iterations):  pireps-train +experiment=fig1a
 # Quick (3 seeds):                                        pireps-train +experiment=quick/fig1a
 # Plot:  python tools/plot_experiment.py multirun/fig1a/<date_time>
+defaults:
+  - base/sweep
+  - _self_
 iterations: 100
 eval_every: 5
-progress: false
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig1a/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       # A method is an algorithm and its policy (experiment/method/*.yaml): the open-loop

@@ -3,13 +3,12 @@
 # The paper: episode-based with N = 2000 reaches what step-based reaches with N = 400.
 # Full protocol (2 × 3 values of N × 10 seeds × 100 iterations):  pireps-train +experiment=fig1b
 # Quick (step N = 400, episode N ∈ {400, 2000}; 3 seeds):       pireps-train +experiment=quick/fig1b
+defaults:
+  - base/sweep
+  - _self_
 iterations: 100
 eval_every: 5
-progress: false
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig1b/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       algorithm: pireps,pireps_episode

@@ -3,13 +3,12 @@
 # fast but stops exploring too soon, small ε converges slowly; ε = 0.9 is best.
 # Full protocol (5 values × 10 seeds × 100 iterations):  pireps-train +experiment=fig3a
 # Quick (ε ∈ {0.3, 0.9, 3}, 3 seeds, 100 iterations):     pireps-train +experiment=quick/fig3a
+defaults:
+  - base/sweep
+  - _self_
 iterations: 100
 eval_every: 5
-progress: false
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig3a/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       algorithm.kl_bound: 0.1,0.3,0.9,1.5,3.0

@@ -4,13 +4,12 @@
 # per step) is all the exploration at the start. The paper: noise only converges very slowly.
 # Full protocol (5 values × 10 seeds × 100 iterations):  pireps-train +experiment=fig3b
 # Quick (init_std ∈ {0.001, 1, 4}, 3 seeds, 50 iterations):  pireps-train +experiment=quick/fig3b
+defaults:
+  - base/sweep
+  - _self_
 iterations: 100
 eval_every: 5
-progress: false
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig3b/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       policy.init_std: 0.001,0.25,1.0,2.0,4.0

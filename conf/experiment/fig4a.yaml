@@ -5,13 +5,12 @@
 # the control cost R = λΣ_ε⁻¹ is higher.
 # Full protocol (6 values × 10 seeds × 100 iterations):  pireps-train +experiment=fig4a
 # Quick (σ_w ∈ {0.05, 0.25, √0.5}, 3 seeds, 100 iterations):  pireps-train +experiment=quick/fig4a
+defaults:
+  - base/sweep
+  - _self_
 iterations: 100
 eval_every: 5
-progress: false
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig4a/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       task.noise_std: 0.025,0.05,0.1,0.25,0.5,0.7071067811865476

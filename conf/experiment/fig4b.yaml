@@ -9,17 +9,15 @@
 # Quick (3 seeds):           pireps-train +experiment=quick/fig4b
 # Plot:  python tools/plot_experiment.py multirun/fig4b/<date_time> --x samples
 defaults:
+  - base/sweep
   - override /algorithm: pireps_model_based
+  - _self_
 iterations: 56
 eval_every: 5
-progress: false
 algorithm:
   model: ensemble
   virtual_updates: 3
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig4b/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       seed: range(0,10)

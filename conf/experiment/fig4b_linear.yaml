@@ -6,13 +6,10 @@
 # Full protocol (10 seeds):  pireps-train +experiment=fig4b_linear
 # Quick (3 seeds):           pireps-train +experiment=quick/fig4b_linear
 defaults:
-  - /experiment/fig4b
+  - fig4b
   - _self_
 algorithm:
   model: linear
   time_bandwidth: 2.0
   forgetting: 0.9
   virtual_updates: 3
-hydra:
-  sweep:
-    dir: multirun/fig4b_linear/${now:%Y-%m-%d_%H-%M-%S}

@@ -6,14 +6,12 @@
 #   pireps-train +experiment=fig5
 # Quick (N ∈ {500, 800}, 3 seeds, 100 iterations):  pireps-train +experiment=quick/fig5
 defaults:
+  - base/sweep
   - override /task: quad_link
+  - _self_
 iterations: 400
 eval_every: 10
-progress: false
 hydra:
-  mode: MULTIRUN
-  sweep:
-    dir: multirun/fig5/${now:%Y-%m-%d_%H-%M-%S}
   sweeper:
     params:
       algorithm.num_samples: 500,800,1500
