@@ -8,8 +8,11 @@ import pytest
 import torch
 from helpers import compose_config as _compose
 from helpers import interrupt_then_resume
+from hydra.errors import ConfigCompositionException
 
+from pireps_torch.algorithms import PIREPS
 from pireps_torch.algorithms.model_based import PIREPSModelBased
+from pireps_torch.algorithms.models import EnsembleModelLearner, LinearModelLearner
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
 from pireps_torch.dynamics import fit_linear_models
 from pireps_torch.dynamics.ensemble import (
@@ -120,60 +123,65 @@ def test_the_state_round_trips_and_a_mismatched_warm_start_is_refused(double_lin
 # ---- the algorithm with model=ensemble ---------------------------------------------------------
 
 LQ = ("task=linear_quadratic", "task.horizon=12", "eval_samples=16", "eval_every=2", "progress=false",
-      "algorithm=pireps_model_based", "algorithm.initial_episodes=10", "algorithm.num_samples=4",
-      "algorithm.virtual_samples=200", "algorithm.model=ensemble", "algorithm.ensemble_members=3",
-      "algorithm.ensemble_hidden=16", "algorithm.ensemble_initial_steps=60", "algorithm.ensemble_steps=20",
-      "algorithm.ensemble_batch_size=32")
+      "algorithm=pireps_model_based", "algorithm.initial_rollouts=10", "algorithm.rollouts_per_iteration=4",
+      "algorithm.pireps.num_samples=200", "algorithm/model=ensemble", "algorithm.model.members=3",
+      "algorithm.model.hidden=16", "algorithm.model.initial_steps=60", "algorithm.model.steps=20",
+      "algorithm.model.batch_size=32")
 
 
 
 def test_fig4b_uses_the_ensemble_and_fig4b_linear_the_papers_models():
     ensemble = build(_compose("+experiment=fig4b", "seed=0"))["algorithm"]
     linear = build(_compose("+experiment=fig4b_linear", "seed=0"))["algorithm"]
-    assert (ensemble.model, ensemble.virtual_updates, ensemble.ensemble_members) == ("ensemble", 3, 5)
-    assert (linear.model, linear.time_bandwidth, linear.forgetting) == ("linear", 2.0, 0.9)
+    assert isinstance(ensemble.model, EnsembleModelLearner) and isinstance(linear.model, LinearModelLearner)
+    assert (ensemble.updates_per_fit, ensemble.model.members, ensemble.model.angle_dims) == (3, 5, 2)
+    assert (linear.model.time_bandwidth, linear.model.forgetting, linear.updates_per_fit) == (2.0, 0.9, 3)
     assert ensemble.rollouts_at(1) == linear.rollouts_at(1) == 25
+    assert ensemble.pireps.num_samples == linear.pireps.num_samples == 1000
 
 
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        (("algorithm.model=gp",), "algorithm.model must be one of 'linear', 'ensemble'; got 'gp'"),
-        (("algorithm.model=ensemble", "algorithm.time_bandwidth=2"),
-         "time_bandwidth and forgetting apply to model=linear only"),
-        (("algorithm.model=ensemble", "algorithm.ensemble_members=0"),
-         "algorithm.ensemble_members must be an integer >= 1, got 0"),
-        (("algorithm.ensemble_learning_rate=0",), "algorithm.ensemble_learning_rate must be a finite number > 0"),
-        (("algorithm.angle_dims=-1",), "algorithm.angle_dims must be an integer >= 0, got -1"),
+        (("algorithm/model=gp",), "Could not find 'algorithm/model/gp'"),
+        (("algorithm/model=ensemble", "algorithm.model.time_bandwidth=2"),
+         "Key 'time_bandwidth' is not in struct"),
+        (("algorithm/model=ensemble", "algorithm.model.members=0"), "members must be an integer >= 1, got 0"),
+        (("algorithm/model=ensemble", "algorithm.model.learning_rate=0"),
+         "learning_rate must be a finite number > 0"),
+        (("algorithm/model=ensemble", "algorithm.model.angle_dims=-1"), "angle_dims must be an integer >= 0, got -1"),
     ],
 )
 def test_bad_ensemble_settings_name_the_key(overrides, message):
-    with pytest.raises(ConfigError) as err:
+    with pytest.raises((ConfigError, ConfigCompositionException)) as err:
         build(_compose("algorithm=pireps_model_based", *overrides))
-    assert message in str(err.value)
+    assert message in str(err.value) + str(err.value.__cause__)
 
 
-def test_angle_dims_default_to_the_tasks_joint_angles():
-    algorithm = PIREPSModelBased(model="ensemble")
-    assert algorithm._angle_dims(SwingUpTask(num_links=4)) == 4
-    assert algorithm._angle_dims(double_integrator()) == 0
-    assert PIREPSModelBased(model="ensemble", angle_dims=1)._angle_dims(SwingUpTask(num_links=4)) == 1
+def test_angle_dims_come_from_the_tasks_joint_angles_in_the_configs():
+    def angle_dims(*overrides):
+        return build(_compose("algorithm=pireps_model_based", "algorithm/model=ensemble", *overrides))["algorithm"].model.angle_dims
+
+    assert angle_dims("task=quad_link") == 4 and angle_dims() == 2
+    assert angle_dims("task=linear_quadratic") == 0
+    assert angle_dims("task=quad_link", "algorithm.model.angle_dims=1") == 1
+    assert EnsembleModelLearner().angle_dims == 0  # in Python: explicit
 
 
 def test_too_many_angle_dims_are_refused_before_the_run():
     with pytest.raises(ConfigError, match=r"angle_dims=5 exceeds the task's state_dim=4"):
-        build(_compose("algorithm=pireps_model_based", "algorithm.model=ensemble", "algorithm.angle_dims=5"))
+        build(_compose("algorithm=pireps_model_based", "algorithm/model=ensemble", "algorithm.model.angle_dims=5"))
 
 
 def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
-    cfg = _compose(*LQ, "iterations=5", "checkpoint_every=2", "algorithm.virtual_updates=2")
+    cfg = _compose(*LQ, "iterations=5", "checkpoint_every=2", "algorithm.updates_per_fit=2")
     summary = make_trainer(cfg, tmp_path / "reference").run()
     assert summary["status"] == "completed"
     history = json.loads((tmp_path / "reference" / "metrics.json").read_text())["history"]
     assert [row["train/samples"] for row in history] == [0, 10, 14, 18, 22, 26]
     assert "model/disagreement" not in history[1]  # nothing held out before the first fit
     assert all(row["model/prediction_error"] > 0 and row["model/disagreement"] > 0 for row in history[2:])
-    single = _compose(*LQ, "iterations=2", "algorithm.ensemble_members=1")
+    single = _compose(*LQ, "iterations=2", "algorithm.model.members=1")
     make_trainer(single, tmp_path / "single").run()
     last = json.loads((tmp_path / "single" / "metrics.json").read_text())["history"][-1]
     assert last["model/disagreement"] == 0.0  # one member: no spread (not NaN)
@@ -190,9 +198,9 @@ def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
 
 
 def test_the_algorithm_state_with_an_ensemble_round_trips():
-    algorithm = PIREPSModelBased(initial_episodes=3, num_samples=2, virtual_samples=50, model="ensemble",
-                                 ensemble_members=2, ensemble_hidden=8, ensemble_initial_steps=10,
-                                 ensemble_steps=5, ensemble_batch_size=16)
+    learner = EnsembleModelLearner(members=2, hidden=8, initial_steps=10, steps=5, batch_size=16)
+    algorithm = PIREPSModelBased(pireps=PIREPS(num_samples=50), model=learner, initial_rollouts=3,
+                                 rollouts_per_iteration=2)
     task = double_integrator(horizon=5)
     policy = LinearGaussianPolicy(horizon=5, state_dim=2, action_dim=1)
     state, generator = algorithm.init_state(), _generator(0)

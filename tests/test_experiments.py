@@ -123,6 +123,17 @@ def test_the_quad_link_is_the_double_link_with_four_links_and_20_nm():
     assert (toolbox["num_links"], toolbox["dt"], toolbox["substeps"], toolbox["clip_command"]) == (4, 0.033, 330, True)
 
 
+def test_model_based_nests_a_full_pireps_and_a_model_learner():
+    node = dict(_node("algorithm=pireps_model_based", key="algorithm"))
+    assert node["pireps"] == {**PIREPS_FLAT, **PIREPS_DEFAULTS, "num_samples": 1000}
+    assert node["model"]["_target_"] == "pireps_torch.algorithms.models.LinearModelLearner"
+    assert node["torque_limit"] == 10.0  # the task's
+    ensemble = dict(_node("algorithm=pireps_model_based", "algorithm/model=ensemble", "task=quad_link", key="algorithm"))
+    assert ensemble["model"]["angle_dims"] == 4 and ensemble["torque_limit"] == 20.0
+    pooled = dict(_node("algorithm=pireps_model_based", "algorithm.pireps.time_pooling=2", key="algorithm"))
+    assert pooled["pireps"]["time_pooling"] == 2
+
+
 @pytest.mark.parametrize("figure", EXPERIMENTS)
 def test_a_quick_experiment_is_the_full_one_with_3_seeds(figure):
     """quick/<figure> = experiment/<figure> + the shared quick overlay (+ its own subset)."""

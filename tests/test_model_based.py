@@ -9,13 +9,16 @@ import torch
 from helpers import compose_config as _compose
 from helpers import interrupt_then_resume
 
-from pireps_torch.algorithms.model_based import PIREPSModelBased, VirtualTask
+from pireps_torch.algorithms import PIREPS, PIREPSState
+from pireps_torch.algorithms.model_based import VIRTUAL_SEED_STRIDE, PIREPSModelBased, VirtualTask
+from pireps_torch.algorithms.models import EnsembleModelLearner, LinearModelLearner, ModelLearner
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
 from pireps_torch.dynamics import LearnedLinearDynamics, LinearModels, fit_linear_models
 from pireps_torch.dynamics.learned import time_kernel
+from pireps_torch.gaussian import gaussian_entropy
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
-from pireps_torch.tasks import double_integrator
+from pireps_torch.tasks import SwingUpTask, Task, double_integrator
 from pireps_torch.train import build, make_trainer
 from pireps_torch.validation import ConfigError
 
@@ -137,8 +140,8 @@ def test_saturated_controls_are_clipped_before_the_model():
 # ---- the algorithm and the trainer mode ------------------------------------------------------
 
 LQ = ("task=linear_quadratic", "task.horizon=12", "eval_samples=16", "eval_every=2", "progress=false",
-      "algorithm=pireps_model_based", "algorithm.initial_episodes=10", "algorithm.num_samples=4",
-      "algorithm.virtual_samples=200")
+      "algorithm=pireps_model_based", "algorithm.initial_rollouts=10", "algorithm.rollouts_per_iteration=4",
+      "algorithm.pireps.num_samples=200")
 
 
 
@@ -147,19 +150,68 @@ def test_the_config_builds_the_paper_protocol():
     algorithm = parts["algorithm"]
     assert isinstance(algorithm, PIREPSModelBased)
     assert (algorithm.rollouts_at(1), algorithm.rollouts_at(2), algorithm.num_samples) == (25, 5, 5)
-    assert algorithm.virtual_samples == 1000 and algorithm.seed == 7  # seed follows the run's
+    assert algorithm.seed == 7  # follows the run's
+    # The inner PI-REPS is algorithm/pireps with the paper's 1000 virtual rollouts per update.
+    assert isinstance(algorithm.pireps, PIREPS) and algorithm.pireps.num_samples == 1000
+    assert (algorithm.pireps.kl_bound, algorithm.pireps.weighting) == (0.9, "step")
+    assert isinstance(algorithm.model, LinearModelLearner) and isinstance(algorithm.model, ModelLearner)
+    assert (algorithm.model.ridge, algorithm.model.forgetting, algorithm.model.noise_scale) == (1e-6, 1.0, 1.0)
+    # ũ saturates at the task's torque limit; a task without one has none.
+    assert algorithm.torque_limit == 10.0 and algorithm.limit(parts["task"]).tolist() == [10.0, 10.0]
+    lq = build(_compose("algorithm=pireps_model_based", "task=linear_quadratic"))
+    assert lq["algorithm"].torque_limit is None and lq["algorithm"].limit(lq["task"]) is None
+    # A task that clips the command before the noise has dynamics that do not saturate.
+    toolbox = build(_compose("algorithm=pireps_model_based", "task=double_link_toolbox"))
+    assert toolbox["algorithm"].limit(toolbox["task"]) is None
+
+
+def test_the_pireps_options_work_through_the_model_based_path(tmp_path):
+    """algorithm.pireps is a full PI-REPS: time pooling and the entropy bound act on the
+    virtual update exactly as they do on a real one."""
+    cfg = _compose(*LQ, "iterations=2", "algorithm.pireps.time_pooling=2",
+                   "algorithm.pireps.entropy_loss_bound=0.01")
+    parts = build(cfg)
+    algorithm, task, policy = parts["algorithm"], parts["task"], parts["policy"]
+    assert (algorithm.pireps.time_pooling, algorithm.pireps.entropy_loss_bound) == (2, 0.01)
+    state = algorithm.init_state()
+    traj = rollout(task, policy, algorithm.rollouts_at(1), generator=torch.Generator().manual_seed(0))
+    before = policy.cov.clone()
+    state, metrics = algorithm.update(task, policy, traj, state)
+    # The entropy bound's own metric, and its guarantee on every step's exploration.
+    assert "policy/entropy_projected" in metrics
+    loss = gaussian_entropy(before) - gaussian_entropy(policy.cov)
+    assert (loss <= 0.01 + 1e-9).all()
+    # The same update by hand: the virtual rollouts the algorithm sampled, then PIREPS with
+    # these options on them, fitted with the pooled weights.
+    reference = LinearGaussianPolicy(horizon=task.horizon, state_dim=2, action_dim=1)
+    model = algorithm.model.load(state.model)
+    generator = torch.Generator().manual_seed(algorithm.seed * VIRTUAL_SEED_STRIDE + 0)
+    dynamics = algorithm.model.dynamics(model, torque_limit=None, dt=task.dynamics.dt,
+                                        state_bounds=None, generator=generator)
+    virtual = rollout(VirtualTask(task, dynamics), reference, 200, generator=generator)
+    PIREPS(num_samples=200, time_pooling=2, entropy_loss_bound=0.01).update(task, reference, virtual, PIREPSState())
+    for key, value in reference.state_dict().items():
+        assert torch.equal(value, policy.state_dict()[key]), key
+    plain = PIREPS(num_samples=200)
+    unpooled = LinearGaussianPolicy(horizon=task.horizon, state_dim=2, action_dim=1)
+    plain.update(task, unpooled, virtual, PIREPSState())
+    assert not torch.equal(unpooled.gain, policy.gain)  # the options did change the fit
 
 
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("algorithm.forgetting=1.5", "algorithm.forgetting must be in (0, 1], got 1.5"),
-        ("algorithm.forgetting=0", "algorithm.forgetting must be a finite number > 0"),
-        ("algorithm.virtual_samples=1", "algorithm.virtual_samples must be an integer >= 2, got 1"),
-        ("algorithm.time_bandwidth=-1", "algorithm.time_bandwidth must be a finite number >= 0"),
-        ("algorithm.model_noise_scale=-0.5", "algorithm.model_noise_scale must be a finite number >= 0"),
-        ("algorithm.initial_episodes=0", "algorithm.initial_episodes must be an integer >= 1, got 0"),
-        ("algorithm.kl_bound=0", "algorithm.kl_bound must be a finite number > 0, got 0"),
+        ("algorithm.model.forgetting=1.5", "forgetting must be in (0, 1], got 1.5"),
+        ("algorithm.model.forgetting=0", "forgetting must be a finite number > 0"),
+        ("algorithm.pireps.num_samples=1", "num_samples must be an integer >= 2, got 1"),
+        ("algorithm.model.time_bandwidth=-1", "time_bandwidth must be a finite number >= 0"),
+        ("algorithm.model.noise_scale=-0.5", "noise_scale must be a finite number >= 0"),
+        ("algorithm.initial_rollouts=0", "algorithm.initial_rollouts must be an integer >= 1, got 0"),
+        ("algorithm.updates_per_fit=0", "algorithm.updates_per_fit must be an integer >= 1, got 0"),
+        ("algorithm.pireps.kl_bound=0", "kl_bound must be a finite number > 0, got 0"),
+        ("algorithm.torque_limit=-1", "algorithm.torque_limit must be a finite number > 0, got -1"),
+        ("algorithm.torque_limit=[1.0,0]", "algorithm.torque_limit[1] must be a finite number > 0, got 0"),
+        ("algorithm.torque_limit=[1.0,2.0,3.0]", "torque_limit has 3 entries but the task has action_dim=2"),
     ],
 )
 def test_bad_settings_name_the_key(override, message):
@@ -168,9 +220,38 @@ def test_bad_settings_name_the_key(override, message):
     assert message in str(err.value)
 
 
+def test_a_learner_that_is_not_one_is_refused():
+    with pytest.raises(ConfigError, match="model must be a ModelLearner"):
+        PIREPSModelBased(model=PIREPS())
+
+
+def test_the_virtual_task_is_the_real_one_with_the_models_dynamics():
+    task = SwingUpTask(num_links=2, clip_command=True)
+    dynamics = LearnedLinearDynamics(_known_system(torch.Generator().manual_seed(0)))
+    virtual = VirtualTask(task, dynamics)
+    assert isinstance(virtual, Task) and virtual.dynamics is dynamics
+    assert (virtual.horizon, virtual.temperature, virtual.state_dim, virtual.action_dim) == (70, 1.0, 4, 2)
+    assert virtual.noise_cov is task.noise_cov and virtual.clip_command is True
+    assert torch.equal(virtual.torque_limit, task.torque_limit)
+    generator = torch.Generator().manual_seed(1)
+    x0 = virtual.initial_state(3, generator)
+    assert torch.equal(x0, task.initial_state(3, torch.Generator().manual_seed(1)))
+    states = torch.randn(71, 3, 4, dtype=torch.float64, generator=generator)
+    assert torch.equal(virtual.reward(states), task.reward(states))
+    assert not hasattr(virtual, "balance_rms")  # nothing beyond the Task protocol is forwarded
+
+
+def test_the_learners_describe_themselves():
+    for learner in (LinearModelLearner(ridge=1e-3, forgetting=0.5),
+                    EnsembleModelLearner(members=2, angle_dims=1, learning_rate=0.01)):
+        again = type(learner)(**learner.constructor_arguments())
+        assert again.constructor_arguments() == learner.constructor_arguments()
+    assert LinearModelLearner(ridge=1e-3).constructor_arguments()["ridge"] == 1e-3
+
+
 def test_a_run_counts_real_episodes_logs_the_model_and_resumes_exactly(tmp_path):
-    cfg = _compose(*LQ, "iterations=5", "checkpoint_every=2", "algorithm.virtual_updates=2",
-                   "algorithm.time_bandwidth=1", "algorithm.forgetting=0.8")
+    cfg = _compose(*LQ, "iterations=5", "checkpoint_every=2", "algorithm.updates_per_fit=2",
+                   "algorithm.model.time_bandwidth=1", "algorithm.model.forgetting=0.8")
     summary = make_trainer(cfg, tmp_path / "reference").run()
     assert summary["status"] == "completed"
     history = json.loads((tmp_path / "reference" / "metrics.json").read_text())["history"]
@@ -193,7 +274,7 @@ def test_a_run_counts_real_episodes_logs_the_model_and_resumes_exactly(tmp_path)
 
 
 def test_the_state_round_trips_through_plain_values():
-    algorithm = PIREPSModelBased(initial_episodes=3, num_samples=2, virtual_samples=50)
+    algorithm = PIREPSModelBased(pireps=PIREPS(num_samples=50), initial_rollouts=3, rollouts_per_iteration=2)
     task = double_integrator(horizon=5)
     policy = LinearGaussianPolicy(horizon=5, state_dim=2, action_dim=1)
     state = algorithm.init_state()

@@ -92,6 +92,10 @@ class MLPEnsemble:
         flat = self.predict_members(states.reshape(-1, shape[-1]), controls.reshape(-1, controls.shape[-1]))
         return flat.mean(dim=0).reshape(shape)
 
+    def predict(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """The members' mean x_{t+1} (the `LearnedModel` prediction): (..., n), (..., m) → (..., n)."""
+        return self.predict_mean(states, controls)
+
     @torch.no_grad()
     def predict_assigned(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """x_{t+1} with sample i of the batch following member i mod E: (B, n), (B, m) → (B, n)."""
@@ -231,7 +235,7 @@ def fit_ensemble(
         residual_std = residual.square().mean(dim=(0, 1)).sqrt().to(states.dtype)
     if not bool(torch.isfinite(residual_std).all()):
         raise FloatingPointError(
-            "the ensemble fit diverged (non-finite residuals); lower ensemble_learning_rate"
+            "the ensemble fit diverged (non-finite residuals); lower the learning_rate of the ensemble learner"
         )
     return MLPEnsemble(
         weights=weights, input_mean=input_mean, input_std=input_std, output_mean=output_mean,
