@@ -43,7 +43,10 @@ def double_link_data():
     task = SwingUpTask(num_links=2)
     policy = LinearGaussianPolicy(horizon=task.horizon, state_dim=4, action_dim=2)
     generator = _generator(0)
-    train, test = rollout(task, policy, 60, generator=generator), rollout(task, policy, 30, generator=generator)
+    train, test = (
+        rollout(task, policy, 60, generator=generator),
+        rollout(task, policy, 30, generator=generator),
+    )
     return task, train, test
 
 
@@ -75,9 +78,16 @@ def test_a_noise_free_linear_system_is_learned_closely():
     task = double_integrator(horizon=10)
     policy = LinearGaussianPolicy(horizon=10, state_dim=2, action_dim=1, init_std=1.0)
     generator = _generator(2)
-    train, test = rollout(task, policy, 200, generator=generator), rollout(task, policy, 50, generator=generator)
+    train, test = (
+        rollout(task, policy, 200, generator=generator),
+        rollout(task, policy, 50, generator=generator),
+    )
     ensemble = _small_fit(train.states, train.controls, hidden=32, steps=1500, batch_size=128)
-    error = (ensemble.predict_mean(test.states[:-1], test.controls) - test.states[1:]).norm(dim=-1).mean()
+    error = (
+        (ensemble.predict_mean(test.states[:-1], test.controls) - test.states[1:])
+        .norm(dim=-1)
+        .mean()
+    )
     change = (test.states[1:] - test.states[:-1]).norm(dim=-1).mean()
     assert error < 0.05 * change
 
@@ -89,7 +99,9 @@ def test_virtual_sample_i_follows_member_i_mod_e(double_link_data):
     members = ensemble.predict_members(x, u)  # (3, 7, 4)
     expected = torch.stack([members[i % 3, i] for i in range(7)])
     torch.testing.assert_close(EnsembleDynamics(ensemble).step(5, x, u), expected)
-    torch.testing.assert_close(EnsembleDynamics(ensemble).step(5, x[:2], u[:2]), expected[:2])  # fewer than E
+    torch.testing.assert_close(
+        EnsembleDynamics(ensemble).step(5, x[:2], u[:2]), expected[:2]
+    )  # fewer than E
     assert not torch.allclose(members[0], members[1])  # the members differ
     # Noise is the residual std per entry; a torque limit clips ũ first.
     noisy = EnsembleDynamics(ensemble, noise_scale=2.0, generator=_generator(3)).step(5, x, u)
@@ -97,7 +109,8 @@ def test_virtual_sample_i_follows_member_i_mod_e(double_link_data):
     torch.testing.assert_close(noisy, expected + 2.0 * ensemble.residual_std * reference)
     limit = torch.tensor([0.5, 0.5], dtype=x.dtype)
     torch.testing.assert_close(
-        EnsembleDynamics(ensemble, torque_limit=limit).step(5, x, u), EnsembleDynamics(ensemble).step(5, x, u.clamp(-0.5, 0.5))
+        EnsembleDynamics(ensemble, torque_limit=limit).step(5, x, u),
+        EnsembleDynamics(ensemble).step(5, x, u.clamp(-0.5, 0.5)),
     )
 
 
@@ -110,7 +123,9 @@ def test_the_state_round_trips_and_a_mismatched_warm_start_is_refused(double_lin
     # Same data, same generator seed: the same weights (the resume guarantee rests on it).
     again = _small_fit(train.states, train.controls, angle_dims=2)
     assert all(torch.equal(again.weights[k], ensemble.weights[k]) for k in ensemble.weights)
-    with pytest.raises(ValueError, match=r"cannot warm-start from an ensemble of shape \(3, 8, 16\)"):
+    with pytest.raises(
+        ValueError, match=r"cannot warm-start from an ensemble of shape \(3, 8, 16\)"
+    ):
         _small_fit(train.states, train.controls, angle_dims=2, previous=ensemble, hidden=32)
     with pytest.raises(ValueError, match="needs the entries"):
         MLPEnsemble.from_state_dict({"w1": ensemble.weights["w1"]})
@@ -122,20 +137,41 @@ def test_the_state_round_trips_and_a_mismatched_warm_start_is_refused(double_lin
 
 # ---- the algorithm with model=ensemble ---------------------------------------------------------
 
-LQ = ("task=linear_quadratic", "task.horizon=12", "eval_samples=16", "eval_every=2", "progress=false",
-      "algorithm=pireps_model_based", "algorithm.initial_rollouts=10", "algorithm.rollouts_per_iteration=4",
-      "algorithm.pireps.num_samples=200", "algorithm/model=ensemble", "algorithm.model.members=3",
-      "algorithm.model.hidden=16", "algorithm.model.initial_steps=60", "algorithm.model.steps=20",
-      "algorithm.model.batch_size=32")
-
+LQ = (
+    "task=linear_quadratic",
+    "task.horizon=12",
+    "eval_samples=16",
+    "eval_every=2",
+    "progress=false",
+    "algorithm=pireps_model_based",
+    "algorithm.initial_rollouts=10",
+    "algorithm.rollouts_per_iteration=4",
+    "algorithm.pireps.num_samples=200",
+    "algorithm/model=ensemble",
+    "algorithm.model.members=3",
+    "algorithm.model.hidden=16",
+    "algorithm.model.initial_steps=60",
+    "algorithm.model.steps=20",
+    "algorithm.model.batch_size=32",
+)
 
 
 def test_fig4b_uses_the_ensemble_and_fig4b_linear_the_papers_models():
     ensemble = build(_compose("+experiment=fig4b", "seed=0"))["algorithm"]
     linear = build(_compose("+experiment=fig4b_linear", "seed=0"))["algorithm"]
-    assert isinstance(ensemble.model, EnsembleModelLearner) and isinstance(linear.model, LinearModelLearner)
-    assert (ensemble.updates_per_fit, ensemble.model.members, ensemble.model.angle_dims) == (3, 5, 2)
-    assert (linear.model.time_bandwidth, linear.model.forgetting, linear.updates_per_fit) == (2.0, 0.9, 3)
+    assert isinstance(ensemble.model, EnsembleModelLearner) and isinstance(
+        linear.model, LinearModelLearner
+    )
+    assert (ensemble.updates_per_fit, ensemble.model.members, ensemble.model.angle_dims) == (
+        3,
+        5,
+        2,
+    )
+    assert (linear.model.time_bandwidth, linear.model.forgetting, linear.updates_per_fit) == (
+        2.0,
+        0.9,
+        3,
+    )
     assert ensemble.rollouts_at(1) == linear.rollouts_at(1) == 25
     assert ensemble.pireps.num_samples == linear.pireps.num_samples == 1000
 
@@ -144,12 +180,22 @@ def test_fig4b_uses_the_ensemble_and_fig4b_linear_the_papers_models():
     ("overrides", "message"),
     [
         (("algorithm/model=gp",), "Could not find 'algorithm/model/gp'"),
-        (("algorithm/model=ensemble", "algorithm.model.time_bandwidth=2"),
-         "Key 'time_bandwidth' is not in struct"),
-        (("algorithm/model=ensemble", "algorithm.model.members=0"), "members must be an integer >= 1, got 0"),
-        (("algorithm/model=ensemble", "algorithm.model.learning_rate=0"),
-         "learning_rate must be a finite number > 0"),
-        (("algorithm/model=ensemble", "algorithm.model.angle_dims=-1"), "angle_dims must be an integer >= 0, got -1"),
+        (
+            ("algorithm/model=ensemble", "algorithm.model.time_bandwidth=2"),
+            "Key 'time_bandwidth' is not in struct",
+        ),
+        (
+            ("algorithm/model=ensemble", "algorithm.model.members=0"),
+            "members must be an integer >= 1, got 0",
+        ),
+        (
+            ("algorithm/model=ensemble", "algorithm.model.learning_rate=0"),
+            "learning_rate must be a finite number > 0",
+        ),
+        (
+            ("algorithm/model=ensemble", "algorithm.model.angle_dims=-1"),
+            "angle_dims must be an integer >= 0, got -1",
+        ),
     ],
 )
 def test_bad_ensemble_settings_name_the_key(overrides, message):
@@ -160,7 +206,9 @@ def test_bad_ensemble_settings_name_the_key(overrides, message):
 
 def test_angle_dims_come_from_the_tasks_joint_angles_in_the_configs():
     def angle_dims(*overrides):
-        return build(_compose("algorithm=pireps_model_based", "algorithm/model=ensemble", *overrides))["algorithm"].model.angle_dims
+        return build(
+            _compose("algorithm=pireps_model_based", "algorithm/model=ensemble", *overrides)
+        )["algorithm"].model.angle_dims
 
     assert angle_dims("task=quad_link") == 4 and angle_dims() == 2
     assert angle_dims("task=linear_quadratic") == 0
@@ -170,7 +218,13 @@ def test_angle_dims_come_from_the_tasks_joint_angles_in_the_configs():
 
 def test_too_many_angle_dims_are_refused_before_the_run():
     with pytest.raises(ConfigError, match=r"angle_dims=5 exceeds the task's state_dim=4"):
-        build(_compose("algorithm=pireps_model_based", "algorithm/model=ensemble", "algorithm.model.angle_dims=5"))
+        build(
+            _compose(
+                "algorithm=pireps_model_based",
+                "algorithm/model=ensemble",
+                "algorithm.model.angle_dims=5",
+            )
+        )
 
 
 def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
@@ -180,7 +234,9 @@ def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
     history = json.loads((tmp_path / "reference" / "metrics.json").read_text())["history"]
     assert [row["train/samples"] for row in history] == [0, 10, 14, 18, 22, 26]
     assert "model/disagreement" not in history[1]  # nothing held out before the first fit
-    assert all(row["model/prediction_error"] > 0 and row["model/disagreement"] > 0 for row in history[2:])
+    assert all(
+        row["model/prediction_error"] > 0 and row["model/disagreement"] > 0 for row in history[2:]
+    )
     single = _compose(*LQ, "iterations=2", "algorithm.model.members=1")
     make_trainer(single, tmp_path / "single").run()
     last = json.loads((tmp_path / "single" / "metrics.json").read_text())["history"][-1]
@@ -189,7 +245,9 @@ def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
     weights = checkpoint["algorithm_state"]["model"]
     assert tuple(weights["w1"].shape) == (3, 3, 16)  # (E, n + m, hidden): no angles here
 
-    interrupt_then_resume(cfg, tmp_path / "run", after=3)  # resumes from the checkpoint of iteration 2
+    interrupt_then_resume(
+        cfg, tmp_path / "run", after=3
+    )  # resumes from the checkpoint of iteration 2
     resumed = load_checkpoint(tmp_path / "run")
     for key, value in checkpoint["policy_state"].items():
         assert torch.equal(value, resumed["policy_state"][key]), key
@@ -199,8 +257,9 @@ def test_an_ensemble_run_logs_the_model_and_resumes_exactly(tmp_path):
 
 def test_the_algorithm_state_with_an_ensemble_round_trips():
     learner = EnsembleModelLearner(members=2, hidden=8, initial_steps=10, steps=5, batch_size=16)
-    algorithm = PIREPSModelBased(pireps=PIREPS(num_samples=50), model=learner, initial_rollouts=3,
-                                 rollouts_per_iteration=2)
+    algorithm = PIREPSModelBased(
+        pireps=PIREPS(num_samples=50), model=learner, initial_rollouts=3, rollouts_per_iteration=2
+    )
     task = double_integrator(horizon=5)
     policy = LinearGaussianPolicy(horizon=5, state_dim=2, action_dim=1)
     state, generator = algorithm.init_state(), _generator(0)

@@ -35,7 +35,6 @@ def _tool(name: str):
     return module
 
 
-
 def _sweep(experiment: str) -> dict[str, list[str]]:
     """The swept values of an experiment, as Hydra's sweeper expands them."""
     cfg = _compose(f"+experiment={experiment}", hydra=True)
@@ -49,7 +48,16 @@ def _sweep(experiment: str) -> dict[str, list[str]]:
 
 
 def test_there_is_a_quick_variant_of_every_figure():
-    assert EXPERIMENTS == ["fig1a", "fig1b", "fig3a", "fig3b", "fig4a", "fig4b", "fig4b_linear", "fig5"]
+    assert EXPERIMENTS == [
+        "fig1a",
+        "fig1b",
+        "fig3a",
+        "fig3b",
+        "fig4a",
+        "fig4b",
+        "fig4b_linear",
+        "fig5",
+    ]
     assert sorted(QUICK) == [f"quick/{e}" for e in EXPERIMENTS]
 
 
@@ -59,7 +67,10 @@ def test_every_job_of_every_sweep_composes_and_builds(experiment):
     seeds = sweep.pop("seed")
     assert len(seeds) == (3 if experiment.startswith("quick/") else 10)
     for values in itertools.product(*sweep.values()):
-        overrides = [f"+experiment={experiment}", *(f"{k}={v}" for k, v in zip(sweep, values, strict=True))]
+        overrides = [
+            f"+experiment={experiment}",
+            *(f"{k}={v}" for k, v in zip(sweep, values, strict=True)),
+        ]
         cfg = _compose(*overrides, "seed=0")
         parts = build(cfg)
         assert cfg.progress is False
@@ -68,8 +79,20 @@ def test_every_job_of_every_sweep_composes_and_builds(experiment):
 
 
 def test_the_sweeps_vary_what_the_figures_vary():
-    assert _sweep("fig1a")["+experiment/method"] == ["pireps", "pireps_no_features", "pi2_feedback", "pi2_open_loop"]
-    assert _sweep("fig4a")["task.noise_std"] == ["0.025", "0.05", "0.1", "0.25", "0.5", "0.7071067811865476"]
+    assert _sweep("fig1a")["+experiment/method"] == [
+        "pireps",
+        "pireps_no_features",
+        "pi2_feedback",
+        "pi2_open_loop",
+    ]
+    assert _sweep("fig4a")["task.noise_std"] == [
+        "0.025",
+        "0.05",
+        "0.1",
+        "0.25",
+        "0.5",
+        "0.7071067811865476",
+    ]
     assert _sweep("fig5")["algorithm.num_samples"] == ["500", "800", "1500"]
     assert _compose("+experiment=fig5").iterations == 400
     assert _compose("+experiment=fig1a").iterations == 100
@@ -79,19 +102,42 @@ def test_the_sweeps_vary_what_the_figures_vary():
 
 # The flat files these configs were before they extended a base (their keys, in order).
 PIREPS_FLAT = {
-    "_target_": "pireps_torch.algorithms.PIREPS", "num_samples": 800, "kl_bound": 0.9,
-    "weighting": "step", "use_features": True, "dual_solver": "newton", "dual_max_iterations": 200,
-    "dual_tolerance": 1e-8, "dual_check_tolerance": 1e-6,
+    "_target_": "pireps_torch.algorithms.PIREPS",
+    "num_samples": 800,
+    "kl_bound": 0.9,
+    "weighting": "step",
+    "use_features": True,
+    "dual_solver": "newton",
+    "dual_max_iterations": 200,
+    "dual_tolerance": 1e-8,
+    "dual_check_tolerance": 1e-6,
 }
 # algorithm/pireps now declares every PIREPS argument; these are the constructor's defaults.
 PIREPS_DEFAULTS = {"entropy_loss_bound": None, "time_pooling": 0, "pool_covariance": True}
 DOUBLE_LINK_FLAT = {
-    "_target_": "pireps_torch.tasks.SwingUpTask", "num_links": 2, "dt": 0.066, "horizon": 70,
-    "torque_limit": 10.0, "friction": 0.025, "link_length": 1.0, "link_mass": 1.0, "inertia": "rod",
-    "integrator": "semi_implicit_euler", "substeps": 10, "noise_std": 0.7071067811865476,
-    "temperature": 1.0, "angle_weight": 10000.0, "velocity_weight": 0.0, "reward_steps": 20,
-    "initial_angle_spread": 0.05, "initial_velocity_spread": 0.1, "success_threshold": 0.15,
-    "clip_command": False, "compile": False, "dtype": "float64", "device": "cpu",
+    "_target_": "pireps_torch.tasks.SwingUpTask",
+    "num_links": 2,
+    "dt": 0.066,
+    "horizon": 70,
+    "torque_limit": 10.0,
+    "friction": 0.025,
+    "link_length": 1.0,
+    "link_mass": 1.0,
+    "inertia": "rod",
+    "integrator": "semi_implicit_euler",
+    "substeps": 10,
+    "noise_std": 0.7071067811865476,
+    "temperature": 1.0,
+    "angle_weight": 10000.0,
+    "velocity_weight": 0.0,
+    "reward_steps": 20,
+    "initial_angle_spread": 0.05,
+    "initial_velocity_spread": 0.1,
+    "success_threshold": 0.15,
+    "clip_command": False,
+    "compile": False,
+    "dtype": "float64",
+    "device": "cpu",
 }
 
 
@@ -120,7 +166,12 @@ def test_the_quad_link_is_the_double_link_with_four_links_and_20_nm():
     expected = {**DOUBLE_LINK_FLAT, "num_links": 4, "torque_limit": 20.0}
     assert _node("task=quad_link", key="task") == list(expected.items())
     toolbox = dict(_node("task=quad_link_toolbox", key="task"))
-    assert (toolbox["num_links"], toolbox["dt"], toolbox["substeps"], toolbox["clip_command"]) == (4, 0.033, 330, True)
+    assert (toolbox["num_links"], toolbox["dt"], toolbox["substeps"], toolbox["clip_command"]) == (
+        4,
+        0.033,
+        330,
+        True,
+    )
 
 
 def test_model_based_nests_a_full_pireps_and_a_model_learner():
@@ -128,23 +179,39 @@ def test_model_based_nests_a_full_pireps_and_a_model_learner():
     assert node["pireps"] == {**PIREPS_FLAT, **PIREPS_DEFAULTS, "num_samples": 1000}
     assert node["model"]["_target_"] == "pireps_torch.algorithms.models.LinearModelLearner"
     assert node["torque_limit"] == 10.0  # the task's
-    ensemble = dict(_node("algorithm=pireps_model_based", "algorithm/model=ensemble", "task=quad_link", key="algorithm"))
+    ensemble = dict(
+        _node(
+            "algorithm=pireps_model_based",
+            "algorithm/model=ensemble",
+            "task=quad_link",
+            key="algorithm",
+        )
+    )
     assert ensemble["model"]["angle_dims"] == 4 and ensemble["torque_limit"] == 20.0
-    pooled = dict(_node("algorithm=pireps_model_based", "algorithm.pireps.time_pooling=2", key="algorithm"))
+    pooled = dict(
+        _node("algorithm=pireps_model_based", "algorithm.pireps.time_pooling=2", key="algorithm")
+    )
     assert pooled["pireps"]["time_pooling"] == 2
 
 
 @pytest.mark.parametrize("figure", EXPERIMENTS)
 def test_a_quick_experiment_is_the_full_one_with_3_seeds(figure):
     """quick/<figure> = experiment/<figure> + the shared quick overlay (+ its own subset)."""
-    full, quick = _compose(f"+experiment={figure}", hydra=True), _compose(f"+experiment=quick/{figure}", hydra=True)
-    own = {"fig3b": {"iterations": 50}, "fig5": {"iterations": 100, "eval_every": 5}}.get(figure, {})
+    full, quick = (
+        _compose(f"+experiment={figure}", hydra=True),
+        _compose(f"+experiment=quick/{figure}", hydra=True),
+    )
+    own = {"fig3b": {"iterations": 50}, "fig5": {"iterations": 100, "eval_every": 5}}.get(
+        figure, {}
+    )
     for key in ("task", "algorithm", "policy", "iterations", "eval_every", "progress", "seed"):
         assert quick[key] == own.get(key, full[key]), key
     assert quick.hydra.sweep.dir.startswith(f"multirun/quick/{figure}/")
     assert full.hydra.sweep.dir.startswith(f"multirun/{figure}/")
     full_sweep, quick_sweep = _sweep(figure), _sweep(f"quick/{figure}")
-    assert quick_sweep.pop("seed") == ["0", "1", "2"] and full_sweep.pop("seed") == [str(i) for i in range(10)]
+    assert quick_sweep.pop("seed") == ["0", "1", "2"] and full_sweep.pop("seed") == [
+        str(i) for i in range(10)
+    ]
     if figure != "fig1b":  # the quick fig1b sweeps three curves instead (experiment/curve)
         assert list(quick_sweep) == list(full_sweep)
         for key, values in quick_sweep.items():
@@ -161,8 +228,13 @@ def _fake_sweep(root: Path) -> None:
         )
         offset = float(job)
         history = [
-            {"iteration": it, "train/samples": 100.0 * it, "eval/return": -1000.0 * (10 - it) - offset,
-             "eval/balance_error": 1.0 / (1 + it), "eval/success_rate": it / 10}
+            {
+                "iteration": it,
+                "train/samples": 100.0 * it,
+                "eval/return": -1000.0 * (10 - it) - offset,
+                "eval/balance_error": 1.0 / (1 + it),
+                "eval/success_rate": it / 10,
+            }
             for it in (0, 5, 10)
         ]
         (path / "metrics.json").write_text(
@@ -179,7 +251,9 @@ def test_plot_tool_draws_a_fake_sweep(tmp_path, capsys):
     assert [r["curve"] for r in rows] == ["ε=0.3", "ε=0.9"]
     # ε = 0.3 holds jobs 0 and 1: final returns −0 − 0 and −0 − 1.
     mean, se = rows[0]["eval/return"]
-    assert mean == pytest.approx(-0.5) and se == pytest.approx(np.std([0.0, 1.0], ddof=1) / np.sqrt(2))
+    assert mean == pytest.approx(-0.5) and se == pytest.approx(
+        np.std([0.0, 1.0], ddof=1) / np.sqrt(2)
+    )
     assert rows[1]["iterations_to_success"] == [5, 5]  # success rate 0.5 first at iteration 5
     assert "| ε=0.9 | 2 | 10 |" in capsys.readouterr().out
 
@@ -191,12 +265,26 @@ def test_plot_tool_draws_several_sweeps_together_and_filters_jobs(tmp_path, caps
     for overrides in second.glob("*/.hydra/overrides.yaml"):  # the second is another experiment
         overrides.write_text(overrides.read_text().replace("quick/fig3a", "quick/fig4b"))
     out = tmp_path / "both"
-    args = [str(first), str(second), "--where", "algorithm.kl_bound=0.9", "--x", "samples",
-            "--log-x", "--samples-label", "real episodes", "--out", str(out)]
+    args = [
+        str(first),
+        str(second),
+        "--where",
+        "algorithm.kl_bound=0.9",
+        "--x",
+        "samples",
+        "--log-x",
+        "--samples-label",
+        "real episodes",
+        "--out",
+        str(out),
+    ]
     assert _tool("plot_experiment").main(args) == 0
     rows = json.loads(out.with_suffix(".json").read_text())
     # ε = 0.3 is filtered out of both sweeps; the two experiments are two curves
-    assert sorted((r["curve"], r["seeds"]) for r in rows) == [("model-based, MLP ensemble", 2), ("quick/fig3a", 2)]
+    assert sorted((r["curve"], r["seeds"]) for r in rows) == [
+        ("model-based, MLP ensemble", 2),
+        ("quick/fig3a", 2),
+    ]
     with pytest.raises(SystemExit):
         _tool("plot_experiment").main([str(first), "--where", "algorithm.kl_bound=7"])
     assert "no job is left" in capsys.readouterr().err
@@ -204,9 +292,14 @@ def test_plot_tool_draws_several_sweeps_together_and_filters_jobs(tmp_path, caps
 
 def test_render_draws_the_arm_at_successive_steps():
     task = SwingUpTask(num_links=2)
-    policy = LinearGaussianPolicy(horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim)
+    policy = LinearGaussianPolicy(
+        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim
+    )
     fig = swing_up_figure(task, policy, generator=torch.Generator().manual_seed(0), dpi=50)
-    assert [ax.get_title() for ax in fig.axes] == ["(a) time steps 1 to 25", "(b) time steps 36 to 70"]
+    assert [ax.get_title() for ax in fig.axes] == [
+        "(a) time steps 1 to 25",
+        "(b) time steps 36 to 70",
+    ]
     assert len(fig.axes[0].lines) == 2 * 25 + 1  # links and joints per step, and the base
     image = swing_up_image(task, policy, generator=torch.Generator().manual_seed(0), dpi=50)
     assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
@@ -218,8 +311,15 @@ def test_one_quick_sweep_runs_and_its_outputs_plot_and_render(tmp_path):
     """The real pipeline at toy size: a multirun of the fig1a sweep (one seed), plot, render."""
     sweep = tmp_path / "sweep"
     cmd = [
-        sys.executable, "-m", "pireps_torch.train", "+experiment=quick/fig1a", "hydra.sweeper.params.seed=0",
-        "iterations=2", "eval_every=1", "algorithm.num_samples=30", "eval_samples=10",
+        sys.executable,
+        "-m",
+        "pireps_torch.train",
+        "+experiment=quick/fig1a",
+        "hydra.sweeper.params.seed=0",
+        "iterations=2",
+        "eval_every=1",
+        "algorithm.num_samples=30",
+        "eval_samples=10",
         f"hydra.sweep.dir={sweep}",
     ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -99,7 +99,9 @@ class VirtualTask:
     def action_dim(self) -> int:
         return self.task.action_dim
 
-    def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def initial_state(
+        self, num_samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """The real task's x_0 ~ μ, shape (N, n)."""
         return self.task.initial_state(num_samples, generator)
 
@@ -167,7 +169,10 @@ class PIREPSModelBased:
             check_non_negative("state_margin", state_margin)
         check_int_at_least("seed", seed, 0)
         self.pireps, self.model = pireps, model
-        self.initial_rollouts, self.rollouts_per_iteration = initial_rollouts, rollouts_per_iteration
+        self.initial_rollouts, self.rollouts_per_iteration = (
+            initial_rollouts,
+            rollouts_per_iteration,
+        )
         self.updates_per_fit, self.torque_limit = updates_per_fit, torque_limit
         self.state_margin = None if state_margin is None else float(state_margin)
         self.seed = seed
@@ -183,14 +188,20 @@ class PIREPSModelBased:
 
         def description(part: Any) -> dict[str, Any]:
             cls = type(part)
-            return {"class": f"{cls.__module__}.{cls.__qualname__}", "kwargs": part.constructor_arguments()}
+            return {
+                "class": f"{cls.__module__}.{cls.__qualname__}",
+                "kwargs": part.constructor_arguments(),
+            }
 
         return {
-            "pireps": description(self.pireps), "model": description(self.model),
+            "pireps": description(self.pireps),
+            "model": description(self.model),
             "initial_rollouts": self.initial_rollouts,
             "rollouts_per_iteration": self.rollouts_per_iteration,
-            "updates_per_fit": self.updates_per_fit, "torque_limit": self.torque_limit,
-            "state_margin": self.state_margin, "seed": self.seed,
+            "updates_per_fit": self.updates_per_fit,
+            "torque_limit": self.torque_limit,
+            "state_margin": self.state_margin,
+            "seed": self.seed,
         }
 
     def rollouts_at(self, iteration: int) -> int:
@@ -216,17 +227,24 @@ class PIREPSModelBased:
         if self.torque_limit is None or task.clip_command:
             return None
         like = task.noise_cov
-        return torch.as_tensor(self.torque_limit, dtype=like.dtype, device=like.device).expand(task.action_dim)
+        return torch.as_tensor(self.torque_limit, dtype=like.dtype, device=like.device).expand(
+            task.action_dim
+        )
 
-    def fit(self, task: Task, state: ModelBasedState, previous: LearnedModel | None) -> LearnedModel:
+    def fit(
+        self, task: Task, state: ModelBasedState, previous: LearnedModel | None
+    ) -> LearnedModel:
         """The learner's model of the real buffer of ``state``, from ``previous`` (the last fit)."""
         fits = int(state.batch.max())  # 0 at the first fit
         generator = torch.Generator(device=state.states.device).manual_seed(
             self.seed * VIRTUAL_SEED_STRIDE + FIT_SEED_OFFSET + fits
         )
         return self.model.fit(
-            state.states, clip_torque(state.controls, self.limit(task)), batch=state.batch,
-            previous=previous, generator=generator,
+            state.states,
+            clip_torque(state.controls, self.limit(task)),
+            batch=state.batch,
+            previous=previous,
+            generator=generator,
         )
 
     def state_bounds(self, state: ModelBasedState) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -237,7 +255,9 @@ class PIREPSModelBased:
         pad = self.state_margin * (high - low)
         return low - pad, high + pad
 
-    def prediction_error(self, task: Task, model: LearnedModel, batch: Trajectories) -> dict[str, float]:
+    def prediction_error(
+        self, task: Task, model: LearnedModel, batch: Trajectories
+    ) -> dict[str, float]:
         """One-step errors of ``model`` on real transitions it was not fitted on, and the
         learner's own held-out figures (`ModelLearner.held_out_metrics`)."""
         x, x_next = batch.states[:-1], batch.states[1:]
@@ -247,11 +267,15 @@ class PIREPSModelBased:
         extra = self.model.held_out_metrics(model, batch.states, inputs)
         return {
             f"{MODEL_TAG}prediction_error": float(error.mean()),
-            f"{MODEL_TAG}prediction_error_relative": float(error.mean() / persistence.mean().clamp_min(1e-12)),
+            f"{MODEL_TAG}prediction_error_relative": float(
+                error.mean() / persistence.mean().clamp_min(1e-12)
+            ),
             **{f"{MODEL_TAG}{k}": v for k, v in extra.items()},
         }
 
-    def _train_metrics(self, task: Task, model: LearnedModel, state: ModelBasedState) -> dict[str, float]:
+    def _train_metrics(
+        self, task: Task, model: LearnedModel, state: ModelBasedState
+    ) -> dict[str, float]:
         x, x_next = state.states[:-1], state.states[1:]
         fitted = model.predict(x, clip_torque(state.controls, self.limit(task)))
         return {
@@ -270,8 +294,13 @@ class PIREPSModelBased:
         device = trajectories.states.device
         previous = None
         if state.num_real:
-            state = replace(state, states=state.states.to(device), controls=state.controls.to(device),
-                            batch=state.batch.to(device), model={k: v.to(device) for k, v in state.model.items()})
+            state = replace(
+                state,
+                states=state.states.to(device),
+                controls=state.controls.to(device),
+                batch=state.batch.to(device),
+                model={k: v.to(device) for k, v in state.model.items()},
+            )
             previous = self.model.load(state.model)
             metrics.update(self.prediction_error(task, previous, trajectories))
         state = append_batch(state, trajectories)
@@ -287,9 +316,15 @@ class PIREPSModelBased:
                 self.seed * VIRTUAL_SEED_STRIDE + updates
             )
             dynamics = self.model.dynamics(
-                model, torque_limit=limit, dt=task.dynamics.dt, state_bounds=bounds, generator=generator,
+                model,
+                torque_limit=limit,
+                dt=task.dynamics.dt,
+                state_bounds=bounds,
+                generator=generator,
             )
-            virtual = rollout(VirtualTask(task, dynamics), policy, self.pireps.num_samples, generator=generator)
+            virtual = rollout(
+                VirtualTask(task, dynamics), policy, self.pireps.num_samples, generator=generator
+            )
             pireps_state, update_metrics = self.pireps.update(task, policy, virtual, pireps_state)
             updates += 1
         metrics.update(update_metrics)
@@ -302,7 +337,9 @@ def append_batch(state: ModelBasedState, trajectories: Trajectories) -> ModelBas
     num, device = trajectories.num_samples, trajectories.states.device
     if not state.num_real:
         batch = torch.zeros(num, dtype=torch.int64, device=device)
-        return replace(state, states=trajectories.states, controls=trajectories.controls, batch=batch)
+        return replace(
+            state, states=trajectories.states, controls=trajectories.controls, batch=batch
+        )
     batch = torch.full((num,), int(state.batch.max()) + 1, dtype=torch.int64, device=device)
     return replace(
         state,

@@ -154,8 +154,10 @@ class LinearModelLearner:
     def constructor_arguments(self) -> dict[str, Any]:
         """The keyword arguments that construct this learner again (plain values)."""
         return {
-            "ridge": self.ridge, "time_bandwidth": self.time_bandwidth,
-            "forgetting": self.forgetting, "noise_scale": self.noise_scale,
+            "ridge": self.ridge,
+            "time_bandwidth": self.time_bandwidth,
+            "forgetting": self.forgetting,
+            "noise_scale": self.noise_scale,
         }
 
     def check_task(self, task: Task) -> None:
@@ -173,8 +175,11 @@ class LinearModelLearner:
         """Refit from scratch with the weights γ^age (``previous`` and ``generator`` unused)."""
         age = (batch.max() - batch).to(states.dtype)
         return fit_linear_models(
-            states, controls, sample_weights=self.forgetting**age,
-            time_bandwidth=self.time_bandwidth, ridge=self.ridge,
+            states,
+            controls,
+            sample_weights=self.forgetting**age,
+            time_bandwidth=self.time_bandwidth,
+            ridge=self.ridge,
         )
 
     def load(self, plain: dict[str, torch.Tensor]) -> LinearModels:
@@ -190,8 +195,12 @@ class LinearModelLearner:
         generator: torch.Generator,
     ) -> LearnedLinearDynamics:
         return LearnedLinearDynamics(
-            model, noise_scale=self.noise_scale, torque_limit=torque_limit,
-            generator=generator, dt=dt, state_bounds=state_bounds,
+            model,
+            noise_scale=self.noise_scale,
+            torque_limit=torque_limit,
+            generator=generator,
+            dt=dt,
+            state_bounds=state_bounds,
         )
 
     def noise_std(self, model: LinearModels) -> float:
@@ -249,9 +258,13 @@ class EnsembleModelLearner:
     def constructor_arguments(self) -> dict[str, Any]:
         """The keyword arguments that construct this learner again (plain values)."""
         return {
-            "members": self.members, "hidden": self.hidden, "initial_steps": self.initial_steps,
-            "steps": self.steps, "batch_size": self.batch_size,
-            "learning_rate": self.learning_rate, "angle_dims": self.angle_dims,
+            "members": self.members,
+            "hidden": self.hidden,
+            "initial_steps": self.initial_steps,
+            "steps": self.steps,
+            "batch_size": self.batch_size,
+            "learning_rate": self.learning_rate,
+            "angle_dims": self.angle_dims,
             "noise_scale": self.noise_scale,
         }
 
@@ -274,12 +287,19 @@ class EnsembleModelLearner:
     ) -> MLPEnsemble:
         """Train a fresh ensemble (``initial_steps``) or ``previous`` further (``steps``)."""
         if previous is not None and not isinstance(previous, MLPEnsemble):
-            raise TypeError(f"an ensemble warm-starts from an MLPEnsemble, got {type(previous).__name__}")
+            raise TypeError(
+                f"an ensemble warm-starts from an MLPEnsemble, got {type(previous).__name__}"
+            )
         return fit_ensemble(
-            states, controls, generator=generator, previous=previous,
-            members=self.members, hidden=self.hidden,
+            states,
+            controls,
+            generator=generator,
+            previous=previous,
+            members=self.members,
+            hidden=self.hidden,
             steps=self.initial_steps if previous is None else self.steps,
-            batch_size=self.batch_size, learning_rate=self.learning_rate,
+            batch_size=self.batch_size,
+            learning_rate=self.learning_rate,
             angle_dims=self.angle_dims,
         )
 
@@ -296,8 +316,12 @@ class EnsembleModelLearner:
         generator: torch.Generator,
     ) -> EnsembleDynamics:
         return EnsembleDynamics(
-            model, noise_scale=self.noise_scale, torque_limit=torque_limit,
-            generator=generator, dt=dt, state_bounds=state_bounds,
+            model,
+            noise_scale=self.noise_scale,
+            torque_limit=torque_limit,
+            generator=generator,
+            dt=dt,
+            state_bounds=state_bounds,
         )
 
     def noise_std(self, model: MLPEnsemble) -> float:
@@ -309,6 +333,8 @@ class EnsembleModelLearner:
         """``disagreement``: the members' spread about their mean next state (mean norm of
         the standard deviation), which grows where the model has seen few data."""
         x = states[:-1]
-        members = model.predict_members(x.reshape(-1, x.shape[-1]), controls.reshape(-1, controls.shape[-1]))
+        members = model.predict_members(
+            x.reshape(-1, x.shape[-1]), controls.reshape(-1, controls.shape[-1])
+        )
         spread = members.std(dim=0, correction=0)  # 0 for a single member, not NaN
         return {"disagreement": float(spread.norm(dim=-1).mean())}

@@ -89,7 +89,9 @@ class MLPEnsemble:
     def predict_mean(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
         """The members' mean x_{t+1}: (..., n), (..., m) → (..., n)."""
         shape = states.shape
-        flat = self.predict_members(states.reshape(-1, shape[-1]), controls.reshape(-1, controls.shape[-1]))
+        flat = self.predict_members(
+            states.reshape(-1, shape[-1]), controls.reshape(-1, controls.shape[-1])
+        )
         return flat.mean(dim=0).reshape(shape)
 
     def predict(self, states: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
@@ -118,7 +120,9 @@ class MLPEnsemble:
     def from_state_dict(cls, plain: dict[str, torch.Tensor]) -> MLPEnsemble:
         missing = [k for k in (*WEIGHT_NAMES, *_STAT_NAMES, "angle_dims") if k not in plain]
         if missing:
-            raise ValueError(f"an MLPEnsemble state needs the entries {missing}, it has {sorted(plain)}")
+            raise ValueError(
+                f"an MLPEnsemble state needs the entries {missing}, it has {sorted(plain)}"
+            )
         return cls(
             weights={k: plain[k] for k in WEIGHT_NAMES},
             **{k: plain[k] for k in _STAT_NAMES},
@@ -138,7 +142,9 @@ def init_weights(
     """Fresh float32 weights: w ~ N(0, 1/fan_in), b = 0, for each of the E members."""
     device = generator.device
     weights = {}
-    for index, (fan_in, fan_out) in enumerate(((d_in, hidden), (hidden, hidden), (hidden, d_out)), 1):
+    for index, (fan_in, fan_out) in enumerate(
+        ((d_in, hidden), (hidden, hidden), (hidden, d_out)), 1
+    ):
         weights[f"w{index}"] = torch.randn(
             members, fan_in, fan_out, generator=generator, device=device
         ) / math.sqrt(fan_in)
@@ -205,7 +211,9 @@ def fit_ensemble(
     output_mean, output_std = delta.mean(0), delta.std(0).clamp_min(1e-6)
     inputs, targets = (features - input_mean) / input_std, (delta - output_mean) / output_std
     if previous is None:
-        weights = init_weights(members=members, d_in=inputs.shape[-1], hidden=hidden, d_out=n, generator=generator)
+        weights = init_weights(
+            members=members, d_in=inputs.shape[-1], hidden=hidden, d_out=n, generator=generator
+        )
     else:
         shape = tuple(previous.weights["w1"].shape)
         if shape != (members, inputs.shape[-1], hidden) or previous.angle_dims != angle_dims:
@@ -220,9 +228,13 @@ def fit_ensemble(
     with torch.enable_grad():
         params = [weights[k].requires_grad_() for k in WEIGHT_NAMES]
         optimiser = torch.optim.Adam(params, lr=learning_rate)
-        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps, eta_min=0.1 * learning_rate)
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+            optimiser, steps, eta_min=0.1 * learning_rate
+        )
         for _ in range(steps):
-            draw = torch.randint(0, count, (members, batch_size), generator=generator, device=device)
+            draw = torch.randint(
+                0, count, (members, batch_size), generator=generator, device=device
+            )
             rows = torch.gather(bootstrap, 1, draw)  # (E, batch): each member's own resample
             loss = (_mlp(weights, inputs[rows]) - targets[rows]).square().mean()
             optimiser.zero_grad(set_to_none=True)
@@ -231,15 +243,22 @@ def fit_ensemble(
             schedule.step()
     weights = {k: v.detach() for k, v in weights.items()}
     with torch.no_grad():
-        residual = _mlp(weights, inputs.expand(members, -1, -1)) * output_std - (delta - output_mean)
+        residual = _mlp(weights, inputs.expand(members, -1, -1)) * output_std - (
+            delta - output_mean
+        )
         residual_std = residual.square().mean(dim=(0, 1)).sqrt().to(states.dtype)
     if not bool(torch.isfinite(residual_std).all()):
         raise FloatingPointError(
             "the ensemble fit diverged (non-finite residuals); lower the learning_rate of the ensemble learner"
         )
     return MLPEnsemble(
-        weights=weights, input_mean=input_mean, input_std=input_std, output_mean=output_mean,
-        output_std=output_std, residual_std=residual_std, angle_dims=angle_dims,
+        weights=weights,
+        input_mean=input_mean,
+        input_std=input_std,
+        output_mean=output_mean,
+        output_std=output_std,
+        residual_std=residual_std,
+        angle_dims=angle_dims,
     )
 
 
@@ -264,15 +283,24 @@ class EnsembleDynamics(ModelDynamics):
     ) -> None:
         super().__init__(
             state_dim=ensemble.output_mean.shape[0],
-            action_dim=ensemble.input_mean.shape[0] - ensemble.output_mean.shape[0] - ensemble.angle_dims,
-            noise_scale=noise_scale, torque_limit=torque_limit, generator=generator, dt=dt,
+            action_dim=ensemble.input_mean.shape[0]
+            - ensemble.output_mean.shape[0]
+            - ensemble.angle_dims,
+            noise_scale=noise_scale,
+            torque_limit=torque_limit,
+            generator=generator,
+            dt=dt,
             state_bounds=state_bounds,
         )
         self.ensemble = ensemble
 
-    def _next(self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def _next(
+        self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None
+    ) -> torch.Tensor:
         shape = x.shape
-        x_next = self.ensemble.predict_assigned(x.reshape(-1, shape[-1]), u.reshape(-1, u.shape[-1])).reshape(shape)
+        x_next = self.ensemble.predict_assigned(
+            x.reshape(-1, shape[-1]), u.reshape(-1, u.shape[-1])
+        ).reshape(shape)
         if self.noise_scale > 0:
             noise = standard_normal(shape, generator=generator, dtype=x.dtype, device=x.device)
             x_next = x_next + self.noise_scale * self.ensemble.residual_std * noise

@@ -59,14 +59,18 @@ class LinearModels:
     def from_state_dict(cls, plain: dict[str, torch.Tensor]) -> LinearModels:
         missing = [k for k in _LINEAR_FIELDS if k not in plain]
         if missing:
-            raise ValueError(f"a LinearModels state needs the entries {missing}, it has {sorted(plain)}")
+            raise ValueError(
+                f"a LinearModels state needs the entries {missing}, it has {sorted(plain)}"
+            )
         return cls(**{k: plain[k] for k in _LINEAR_FIELDS})
 
 
 _LINEAR_FIELDS = ("A", "B", "offset", "noise_cov", "effective_samples")
 
 
-def time_kernel(horizon: int, bandwidth: float, *, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
+def time_kernel(
+    horizon: int, bandwidth: float, *, dtype: torch.dtype, device: torch.device | str
+) -> torch.Tensor:
     """K[t, s] = exp(−½ ((t − s)/bandwidth)²), 1 on the diagonal; bandwidth 0: the identity.
 
     Shape (T, T): row t weighs the transitions of step s in the fit of step t.
@@ -109,7 +113,11 @@ def fit_linear_models(
     if num < 1:
         raise ValueError("fit_linear_models needs at least one trajectory")
     dtype, device = states.dtype, states.device
-    weights = torch.ones(num, dtype=dtype, device=device) if sample_weights is None else sample_weights.to(dtype)
+    weights = (
+        torch.ones(num, dtype=dtype, device=device)
+        if sample_weights is None
+        else sample_weights.to(dtype)
+    )
     data = torch.cat([states[:-1], controls, states[1:]], dim=-1)  # z = (x, ũ, x'), (T, M, D)
     center = data.mean(dim=(0, 1))  # a global shift against cancellation in the raw moments
     data = data - center
@@ -117,7 +125,9 @@ def fit_linear_models(
     # w[t, s, i] = K[t, s] w_i, summed over (s, i): raw moments of step t's weighted data
     mass = kernel.sum(-1) * weights.sum()  # (T,)
     first = kernel @ (weights @ data)  # (T, D)
-    second = torch.einsum("ts,sid,sie->tde", kernel, data * weights[None, :, None], data)  # (T, D, D)
+    second = torch.einsum(
+        "ts,sid,sie->tde", kernel, data * weights[None, :, None], data
+    )  # (T, D, D)
     sum_sq = (kernel**2).sum(-1) * (weights**2).sum()
     mean = first / mass[:, None]
     cov = second / mass[:, None, None] - mean[:, :, None] * mean[:, None, :]
@@ -137,7 +147,10 @@ def fit_linear_models(
     mean_z, mean_y = mean[:, :d_in] + center[:d_in], mean[:, d_in:] + center[d_in:]
     offset = mean_y - (gain @ mean_z[..., None])[..., 0]
     return LinearModels(
-        A=gain[..., :n], B=gain[..., n:], offset=offset, noise_cov=residual_cov,
+        A=gain[..., :n],
+        B=gain[..., n:],
+        offset=offset,
+        noise_cov=residual_cov,
         effective_samples=mass**2 / sum_sq,
     )
 
@@ -176,7 +189,9 @@ class ModelDynamics:
         self.noise_scale = float(noise_scale)
         self.torque_limit, self.state_bounds, self.generator = torque_limit, state_bounds, generator
 
-    def _next(self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def _next(
+        self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None
+    ) -> torch.Tensor:
         raise NotImplementedError
 
     def step(
@@ -213,16 +228,27 @@ class LearnedLinearDynamics(ModelDynamics):
         state_bounds: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> None:
         super().__init__(
-            state_dim=models.A.shape[-1], action_dim=models.B.shape[-1], noise_scale=noise_scale,
-            torque_limit=torque_limit, generator=generator, dt=dt, state_bounds=state_bounds,
+            state_dim=models.A.shape[-1],
+            action_dim=models.B.shape[-1],
+            noise_scale=noise_scale,
+            torque_limit=torque_limit,
+            generator=generator,
+            dt=dt,
+            state_bounds=state_bounds,
         )
         self.models = models
         self.linear = LinearGaussianDynamics(
-            A=models.A, B=models.B, offset=models.offset,
+            A=models.A,
+            B=models.B,
+            offset=models.offset,
             noise_cov=noise_scale**2 * models.noise_cov if noise_scale > 0 else None,
-            dt=dt, dtype=models.A.dtype, device=models.A.device,
+            dt=dt,
+            dtype=models.A.dtype,
+            device=models.A.device,
         )
         self.horizon = models.A.shape[0]
 
-    def _next(self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    def _next(
+        self, t: int, x: torch.Tensor, u: torch.Tensor, generator: torch.Generator | None
+    ) -> torch.Tensor:
         return self.linear.step(t, x, u, generator)
