@@ -21,6 +21,8 @@ CONF = Path(__file__).resolve().parents[1] / "conf"
 ALGORITHMS = sorted(p.stem for p in (CONF / "algorithm").glob("*.yaml"))
 METHODS = sorted(p.stem for p in (CONF / "experiment" / "method").glob("*.yaml"))
 OPEN_LOOP = {"pi2_open_loop": "policy=linear_gaussian_open_loop"}
+# N per update; model-based PI-REPS's update is its nested PI-REPS on virtual rollouts.
+SAMPLES = {"pireps_model_based": "algorithm.pireps.num_samples=60"}
 
 
 
@@ -49,7 +51,8 @@ def test_pi2_uses_the_path_values_to_come():
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_every_algorithm_config_runs_two_iterations(algorithm, tmp_path):
-    overrides = [f"algorithm={algorithm}", "algorithm.num_samples=60", OPEN_LOOP.get(algorithm, "")]
+    samples = SAMPLES.get(algorithm, "algorithm.num_samples=60")
+    overrides = [f"algorithm={algorithm}", samples, OPEN_LOOP.get(algorithm, "")]
     parts = build(_compose(*filter(None, overrides)))
     policy = parts["policy"]
     before = policy.offset.clone()
