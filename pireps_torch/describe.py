@@ -147,6 +147,8 @@ def builtin_classes() -> dict[str, type]:
         algorithms.PIREPS,
         algorithms.PI2,
         algorithms.PIREPSModelBased,
+        algorithms.LinearModelLearner,
+        algorithms.EnsembleModelLearner,
     ]
     return {class_path(cls): cls for cls in classes}
 
@@ -184,4 +186,13 @@ def rebuild(
             f"a description is {{'class': …, 'kwargs': {{…}}}}, got {description!r}"
         )
     cls = resolve_class(description["class"], allowed=allowed)
-    return cls(**{**dict(description["kwargs"]), **overrides})
+    kwargs = {
+        # a part made of parts (model-based PI-REPS holds a PIREPS and a model learner)
+        key: rebuild(value, allowed=allowed) if _is_description(value) else value
+        for key, value in dict(description["kwargs"]).items()
+    }
+    return cls(**{**kwargs, **overrides})
+
+
+def _is_description(value: Any) -> bool:
+    return isinstance(value, Mapping) and set(value) == {"class", "kwargs"}

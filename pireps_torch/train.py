@@ -84,6 +84,11 @@ def _build(group: str, node: DictConfig, **kwargs: Any) -> Any:
     try:
         return instantiate(node, **kwargs)
     except InstantiationException as err:
+        # A nested part (e.g. algorithm.pireps) failed: name its key and class, not the outer's.
+        nested = re.search(r"\nfull_key: ([\w.]+)\s*$", str(err))
+        if nested and nested.group(1).startswith(f"{group}."):
+            node = OmegaConf.select(node, nested.group(1)[len(group) + 1 :])
+            group = nested.group(1)
         cause = err.__cause__
         if isinstance(cause, TypeError):
             raise ConfigError(_explain_type_error(group, node, cause)) from cause

@@ -4,6 +4,12 @@ from pireps_torch.algorithms.base import Algorithm, AlgorithmDefaults
 from pireps_torch.algorithms.dual import DualSolution, solve_dual
 from pireps_torch.algorithms.features import quadratic_features, standardize, state_features
 from pireps_torch.algorithms.model_based import ModelBasedState, PIREPSModelBased
+from pireps_torch.algorithms.models import (
+    EnsembleModelLearner,
+    LearnedModel,
+    LinearModelLearner,
+    ModelLearner,
+)
 from pireps_torch.algorithms.pi2 import PI2, PI2State, pi2_weights
 from pireps_torch.algorithms.pireps import (
     PIREPS,
@@ -20,7 +26,11 @@ __all__ = [
     "Algorithm",
     "AlgorithmDefaults",
     "DualSolution",
+    "EnsembleModelLearner",
+    "LearnedModel",
+    "LinearModelLearner",
     "ModelBasedState",
+    "ModelLearner",
     "PI2State",
     "PIREPSModelBased",
     "PIREPSState",

@@ -113,6 +113,10 @@ class VirtualTask:
         """The real task's evaluation figures, of virtual trajectories."""
         return self.task.metrics(trajectories)
 
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """The real task's saturation of the command, (..., m) → (..., m)."""
+        return self.task.saturate(u)
+
 
 class PIREPSModelBased:
     """PI-REPS on virtual rollouts from a learned model of the system.
@@ -204,6 +208,10 @@ class PIREPSModelBased:
             "seed": self.seed,
         }
 
+    def check_policy(self, policy: Policy) -> None:
+        """The nested PIREPS's requirements of the policy (its options' capabilities)."""
+        self.pireps.check_policy(policy)
+
     def rollouts_at(self, iteration: int) -> int:
         """Real trajectories the trainer collects at ``iteration`` (1-based)."""
         return self.initial_rollouts if iteration == 1 else self.rollouts_per_iteration
@@ -215,6 +223,7 @@ class PIREPSModelBased:
                 f"torque_limit has {len(self.torque_limit)} entries but the task has "
                 f"action_dim={task.action_dim}; expected one number or {task.action_dim}"
             )
+        self.pireps.check_task(task)
         self.model.check_task(task)
 
     def init_state(self) -> ModelBasedState:
