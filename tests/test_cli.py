@@ -30,9 +30,26 @@ def test_every_task_config_builds(task):
     assert parts["policy"].horizon == parts["task"].horizon
 
 
+# Options that need a capability the policy lacks, refused before anything runs.
+_OPEN_LOOP = "open-loop PI control needs a policy without feedback"
+_ENTROPY = r"algorithm.entropy_loss_bound needs a policy with an exploration covariance"
+REFUSED_PAIRS = {
+    ("pi2_open_loop", "linear_gaussian"): _OPEN_LOOP,
+    ("pi2_open_loop", "mlp"): _OPEN_LOOP,
+    ("pi2_open_loop", "mixture"): _OPEN_LOOP,
+    ("pireps_beyond", "mixture"): _ENTROPY,
+    ("pireps_entropy", "mixture"): _ENTROPY,
+}
+
+
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 @pytest.mark.parametrize("policy", POLICIES)
 def test_every_algorithm_and_policy_config_builds(algorithm, policy):
+    refused = REFUSED_PAIRS.get((algorithm, policy))
+    if refused is not None:  # the parts do not fit: refused when they are put together
+        with pytest.raises(ConfigError, match=refused):
+            build(_compose(f"algorithm={algorithm}", f"policy={policy}"))
+        return
     parts = build(_compose(f"algorithm={algorithm}", f"policy={policy}"))
     # N real rollouts per iteration: the paper's 800; model-based PI-REPS collects 5 (its
     # 1000 virtual ones per update come from the models)
