@@ -32,11 +32,12 @@ def test_every_task_config_builds(task):
 
 # Options that need a capability the policy lacks, refused before anything runs.
 _OPEN_LOOP = "open-loop PI control needs a policy without feedback"
+_NO_SWITCH = r"algorithm.open_loop needs a policy with a `feedback` switch"
 _ENTROPY = r"algorithm.entropy_loss_bound needs a policy with an exploration covariance"
 REFUSED_PAIRS = {
     ("pi2_open_loop", "linear_gaussian"): _OPEN_LOOP,
-    ("pi2_open_loop", "mlp"): _OPEN_LOOP,
-    ("pi2_open_loop", "mixture"): _OPEN_LOOP,
+    ("pi2_open_loop", "mlp"): _NO_SWITCH,
+    ("pi2_open_loop", "mixture"): _NO_SWITCH,
     ("pireps_beyond", "mixture"): _ENTROPY,
     ("pireps_entropy", "mixture"): _ENTROPY,
 }
