@@ -29,4 +29,4 @@ hydra:
     chdir: false
   callbacks:
     validate_config:    # checks every value before Hydra creates a directory (exit code 2)
-      _target_: pireps_torch.train.ValidateConfig
+      _target_: pireps_torch.cli.ValidateConfig

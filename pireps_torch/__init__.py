@@ -5,11 +5,13 @@ Example:
     >>> task = pt.SwingUpTask()                          # the paper's double link
     >>> policy = pt.LinearGaussianPolicy.for_task(task)
     >>> algorithm = pt.PIREPS()                          # N = 800, ε = 0.9
-    >>> policy = pt.load_policy("runs/double_link")      # after training; built-ins allowed
+    >>> summary = pt.train(task, policy, algorithm, iterations=100, output_dir="runs/double_link")
+    >>> policy = pt.load_policy("runs/double_link")      # built-in classes allowed
     >>> u = task.saturate(policy.act(t, x))              # the command as the system applies it
 """
 
-from pireps_torch.algorithms import PI2, PIREPS, Algorithm, solve_dual
+from pireps_torch.algorithms import PI2, PIREPS, Algorithm, PIREPSModelBased, solve_dual
+from pireps_torch.api import train
 from pireps_torch.checkpoint import load_policy, register_policy
 from pireps_torch.compatibility import check_compatible
 from pireps_torch.describe import describe, rebuild
@@ -22,6 +24,7 @@ from pireps_torch.policies import (
     Policy,
 )
 from pireps_torch.rollout import Trajectories, rollout
+from pireps_torch.training import Trainer, TrainingFailed
 from pireps_torch.tasks import LinearQuadraticTask, ObstacleTask, SwingUpTask, Task
 
 __version__ = "0.1.0"
@@ -29,6 +32,7 @@ __version__ = "0.1.0"
 __all__ = [
     "PI2",
     "PIREPS",
+    "PIREPSModelBased",
     "Algorithm",
     "GaussianPolicy",
     "LinearGaussianPolicy",
@@ -39,6 +43,8 @@ __all__ = [
     "Policy",
     "SwingUpTask",
     "Task",
+    "Trainer",
+    "TrainingFailed",
     "Trajectories",
     "check_compatible",
     "describe",
@@ -48,4 +54,5 @@ __all__ = [
     "register_policy",
     "rollout",
     "solve_dual",
+    "train",
 ]

@@ -22,7 +22,7 @@ def interrupt_then_resume(cfg, run_dir, *, after: int) -> tuple[dict, dict]:
 
     import pytest
 
-    from pireps_torch.train import make_trainer
+    from pireps_torch.cli import make_trainer
 
     def interrupt(iteration, metrics):
         if iteration == after:

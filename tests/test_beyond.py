@@ -14,7 +14,7 @@ from pireps_torch.gaussian import entropy_projection, gaussian_entropy
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask
-from pireps_torch.train import build
+from pireps_torch.cli import build
 from pireps_torch.trainer import Trainer
 from pireps_torch.validation import ConfigError
 

@@ -13,7 +13,7 @@ from helpers import compose_config as _compose
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pireps_torch.checkpoint import load_checkpoint, load_policy
-from pireps_torch.train import build
+from pireps_torch.cli import build
 from pireps_torch.validation import ConfigError
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -126,7 +126,7 @@ def test_a_cuda_index_past_the_last_device_is_refused():
 
 
 def _run(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={tmp_path}", *overrides]
+    cmd = [sys.executable, "-m", "pireps_torch.cli", f"hydra.run.dir={tmp_path}", *overrides]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=300)
 
 

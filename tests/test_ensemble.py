@@ -24,7 +24,7 @@ from pireps_torch.dynamics.ensemble import (
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask, double_integrator
-from pireps_torch.train import build, make_trainer
+from pireps_torch.cli import build, make_trainer
 from pireps_torch.validation import ConfigError
 
 

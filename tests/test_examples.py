@@ -123,7 +123,7 @@ def cli_sweep(tmp_path_factory):
     # The console script of this interpreter's install, else the one on PATH, else its module.
     beside = Path(sys.executable).with_name("pireps-train")
     script = str(beside) if beside.exists() else shutil.which("pireps-train")
-    command = [script] if script else [sys.executable, "-m", "pireps_torch.train"]
+    command = [script] if script else [sys.executable, "-m", "pireps_torch.cli"]
     command += [
         "--multirun",
         "hydra.searchpath=[file://examples/cartpole/conf]",

@@ -19,7 +19,7 @@ from omegaconf import OmegaConf
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.render import figure_to_rgb, swing_up_figure, swing_up_image
 from pireps_torch.tasks import SwingUpTask
-from pireps_torch.train import build
+from pireps_torch.cli import build
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("fig*.yaml"))
@@ -313,7 +313,7 @@ def test_one_quick_sweep_runs_and_its_outputs_plot_and_render(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "pireps_torch.train",
+        "pireps_torch.cli",
         "+experiment=quick/fig1a",
         "hydra.sweeper.params.seed=0",
         "iterations=2",

@@ -19,7 +19,7 @@ from pireps_torch.gaussian import gaussian_entropy
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask, Task, double_integrator
-from pireps_torch.train import build, make_trainer
+from pireps_torch.cli import build, make_trainer
 from pireps_torch.validation import ConfigError
 
 T, N_STATE, N_ACTION = 6, 3, 2

@@ -13,7 +13,7 @@ from hydra import compose, initialize_config_module
 
 from pireps_torch.checkpoint import load_policy, save_checkpoint
 from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy, Policy
-from pireps_torch.train import build
+from pireps_torch.cli import build
 
 F64 = torch.float64
 T, n, m = 3, 2, 2

@@ -36,7 +36,7 @@ from pireps_torch.checkpoint import (
     state_to_plain,
 )
 from pireps_torch.policies import LinearGaussianPolicy
-from pireps_torch.train import ValidateConfig, make_trainer, validate
+from pireps_torch.cli import ValidateConfig, make_trainer, validate
 from pireps_torch.trainer import TrainingFailed
 from pireps_torch.validation import ConfigError
 
@@ -88,7 +88,7 @@ def _env() -> dict[str, str]:
 
 
 def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "pireps_torch.train", *args]
+    cmd = [sys.executable, "-m", "pireps_torch.cli", *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
 
 
@@ -289,7 +289,7 @@ def test_a_run_killed_with_sigkill_resumes_to_the_same_final_policy(tmp_path):
     run_dir = tmp_path / "killed"
     # The run to kill is told to go on far longer, so a loaded machine that lets it run on
     # before the kill lands cannot let it finish; `iterations` may change on resume.
-    cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={run_dir}", *overrides, "iterations=100000"]
+    cmd = [sys.executable, "-m", "pireps_torch.cli", f"hydra.run.dir={run_dir}", *overrides, "iterations=100000"]
     proc = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
@@ -509,7 +509,7 @@ def test_a_timeout_signal_requeues_the_job_which_resumes(tmp_path, request):
     overrides = (*LQ, "iterations=150", "checkpoint_every=10", "eval_every=50")
     make_trainer(_compose(*overrides, "seed=0"), tmp_path / "reference").run()
     sweep = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "pireps_torch.train", "--multirun", "hydra/launcher=submitit_local",
+    cmd = [sys.executable, "-m", "pireps_torch.cli", "--multirun", "hydra/launcher=submitit_local",
            f"hydra.sweep.dir={sweep}", *overrides, "seed=0"]
     proc = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     while not (sweep / "0" / "checkpoint.pt").exists():

@@ -20,7 +20,7 @@ from pireps_torch.api import train
 from pireps_torch.checkpoint import load_checkpoint, load_policy
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.tasks.linear_quadratic import double_integrator
-from pireps_torch.train import _sweep_jobs
+from pireps_torch.cli import _sweep_jobs
 from pireps_torch.training import Callback, Trainer
 
 SELF_DESCRIBING = hasattr(LinearGaussianPolicy, "constructor_arguments")
@@ -175,7 +175,7 @@ def test_a_callback_of_the_wrong_kind_is_refused(tmp_path):
 
 def test_the_loop_and_the_command_line_do_not_import_matplotlib():
     code = (
-        "import sys, pireps_torch.training.loop, pireps_torch.train, pireps_torch.api; "
+        "import sys, pireps_torch.training.loop, pireps_torch.cli, pireps_torch.api; "
         "print(sorted(m for m in sys.modules if m.startswith('matplotlib') or m == 'pireps_torch.render'))"
     )
     result = subprocess.run(

@@ -370,7 +370,7 @@ def bench_train(device: str, compiled: bool) -> None:
     rows = []
     for fused in (False, True) if compiled else (False,):
         with tempfile.TemporaryDirectory() as out:
-            cmd = [sys.executable, "-m", "pireps_torch.train", f"hydra.run.dir={out}",
+            cmd = [sys.executable, "-m", "pireps_torch.cli", f"hydra.run.dir={out}",
                    "progress=false", f"device={device}"]
             if fused:
                 cmd.append("task.compile=true")

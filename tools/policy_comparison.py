@@ -4,7 +4,7 @@
         [--policies linear_gaussian mlp mixture] [--out comparison.json] [overrides ...]
 
 Each run is exactly ``pireps-train policy=<name> seed=<s> [overrides]`` (the same Hydra
-config, built by `pireps_torch.train.build`, trained by `Trainer`; outputs under a temporary
+config, built by `pireps_torch.cli.build`, trained by `Trainer`; outputs under a temporary
 directory): double-link swing-up, step-based PI-REPS, N = 800, 100 iterations, evaluation on
 1000 noisy rollouts of the deterministic controller every 10 iterations (ALGORITHM.md §5).
 Prints a markdown table: final balance error and success rate, the first evaluated
@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_module
 
-from pireps_torch.train import build
+from pireps_torch.cli import build
 from pireps_torch.trainer import Trainer
 
 BALANCE_TARGET, SUCCESS_TARGET = 0.15, 0.80

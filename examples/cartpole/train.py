@@ -19,7 +19,6 @@ import torch
 from cartpole import CartPoleTask  # this folder is on sys.path when the file runs as a script
 
 import pireps_torch as pt
-from pireps_torch.checkpoint import load_policy
 
 # The settings the cart-pole learns with (examples/cartpole/README.md): a wide initial
 # exploration, because swinging the pole up takes forces near the limit.
@@ -42,14 +41,9 @@ def train_cartpole(
         The run's summary; ``summary["final"]`` holds the last evaluation's ``eval/…`` figures.
     """
     task = CartPoleTask()
-    policy = pt.LinearGaussianPolicy(
-        horizon=task.horizon,
-        state_dim=task.state_dim,
-        action_dim=task.action_dim,
-        init_std=INIT_STD,
-    )
+    policy = pt.LinearGaussianPolicy.for_task(task, init_std=INIT_STD)
     algorithm = pt.PIREPS(num_samples=num_samples, kl_bound=KL_BOUND)
-    return _train(
+    return pt.train(
         task,
         policy,
         algorithm,
@@ -61,33 +55,15 @@ def train_cartpole(
     )
 
 
-def _train(task, policy, algorithm, **kwargs: Any) -> dict[str, Any]:
-    """``pt.train(task, policy, algorithm, **kwargs)``, the one-call API."""
-    if callable(getattr(pt, "train", None)):
-        return pt.train(task, policy, algorithm, **kwargs)
-    # Where the installed pireps_torch has no pt.train, its Trainer does the same.
-    from pireps_torch.trainer import Trainer
-
-    policy_kwargs = {
-        "horizon": policy.horizon,
-        "state_dim": policy.state_dim,
-        "action_dim": policy.action_dim,
-        "init_std": INIT_STD,
-    }
-    return Trainer(
-        task=task, policy=policy, algorithm=algorithm, policy_kwargs=policy_kwargs, **kwargs
-    ).run()
-
-
 def swing_up(output_dir: str | Path, seed: int = 0) -> torch.Tensor:
     """Reload the trained policy and run it once, under the control noise; the states (T+1, 4)."""
-    task, policy = CartPoleTask(), load_policy(output_dir)
+    task, policy = CartPoleTask(), pt.load_policy(output_dir)
     generator = torch.Generator().manual_seed(seed)
     x = task.initial_state(1, generator)
     states = [x]
     noise_std = task.noise_cov.diagonal().sqrt()
     for t in range(task.horizon):
-        u = policy.act(t, x)  # the command; the dynamics saturates u + ε
+        u = policy.act(t, x)  # the command; the dynamics saturates u + ε (task.saturate)
         noise = torch.randn(u.shape, generator=generator, dtype=u.dtype) * noise_std
         x = task.dynamics.step(t, x, u + noise)
         states.append(x)

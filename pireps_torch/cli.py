@@ -1,4 +1,4 @@
-"""Command line: ``pireps-train`` / ``python -m pireps_torch.train`` (Hydra).
+"""Command line: ``pireps-train`` / ``python -m pireps_torch.cli`` (Hydra).
 
 Hydra composes ``conf/`` (task, algorithm, policy, experiment groups) and this module
 instantiates the components and hands them to the plain-Python `Trainer`.
