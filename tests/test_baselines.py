@@ -10,10 +10,10 @@ import torch
 from helpers import compose_config as _compose
 
 from pireps_torch.algorithms import PI2, PIREPS, pi2_weights
+from pireps_torch.cli import build
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask
-from pireps_torch.cli import build
 from pireps_torch.trainer import Trainer
 from pireps_torch.validation import ConfigError
 
@@ -69,9 +69,10 @@ def test_every_algorithm_config_runs_two_iterations(algorithm, tmp_path):
 
 
 def test_open_loop_baseline_refuses_a_policy_with_feedback(tmp_path):
-    parts = build(_compose("algorithm=pi2_open_loop", "algorithm.num_samples=20"))
+    # refused when the parts are put together, before a trainer (or a run directory) exists
     with pytest.raises(ConfigError, match="policy=linear_gaussian_open_loop"):
-        Trainer(**parts, output_dir=tmp_path, iterations=1, eval_samples=5).run()
+        build(_compose("algorithm=pi2_open_loop", "algorithm.num_samples=20"))
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("method", METHODS)
