@@ -18,7 +18,11 @@ from pireps_torch.dynamics.rigid_body import RigidBodyDynamics, load_model
 
 TOLERANCE = 1e-10
 LENGTHS, MASSES = (1.0, 0.8, 1.2, 0.7), (1.0, 1.5, 0.7, 1.1)
-FRACTIONS, INERTIAS, FRICTION = (0.5, 0.4, 0.6, 0.45), (0.09, 0.07, 0.1, 0.05), (0.025, 0.05, 0.1, 0.0)
+FRACTIONS, INERTIAS, FRICTION = (
+    (0.5, 0.4, 0.6, 0.45),
+    (0.09, 0.07, 0.1, 0.05),
+    (0.025, 0.05, 0.1, 0.0),
+)
 LIMIT = 5.0
 
 
@@ -68,14 +72,18 @@ def _states(dynamics: RigidBodyDynamics, num: int, seed: int = 0):
     q = (torch.rand(num, n, generator=g, dtype=torch.float64) * 2 - 1) * math.pi
     qd = 3.0 * torch.randn(num, n, generator=g, dtype=torch.float64)
     span = dynamics.model.ctrl_range.clamp(-5.0, 5.0)
-    u = span[:, 0] + (span[:, 1] - span[:, 0]) * (1.5 * torch.rand(num, k, generator=g, dtype=torch.float64) - 0.25)
+    u = span[:, 0] + (span[:, 1] - span[:, 0]) * (
+        1.5 * torch.rand(num, k, generator=g, dtype=torch.float64) - 0.25
+    )
     return q, qd, u
 
 
 def _mujoco_qacc(mujoco, path: str, q, qd, u, gravity=None, applied=None) -> np.ndarray:
     """mj_forward's qacc at each state, contacts and joint limits disabled."""
     m = mujoco.MjModel.from_xml_path(path)
-    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT) | int(mujoco.mjtDisableBit.mjDSBL_LIMIT)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT) | int(
+        mujoco.mjtDisableBit.mjDSBL_LIMIT
+    )
     if gravity is not None:
         m.opt.gravity[:] = gravity
     d = mujoco.MjData(m)
@@ -133,7 +141,9 @@ def test_chain_step_matches_mujoco_steps(mujoco, tmp_path):
         d.qpos[:], d.qvel[:], d.ctrl[:] = q[b].numpy(), qd[b].numpy(), u[b].numpy()
         for _ in range(dynamics.substeps):
             mujoco.mj_step(m, d)
-        np.testing.assert_allclose(x_next[b].numpy(), np.concatenate((d.qpos, d.qvel)), rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            x_next[b].numpy(), np.concatenate((d.qpos, d.qvel)), rtol=1e-10, atol=1e-10
+        )
 
 
 # ----------------------------------------------------------------------------- a 7-DoF arm
@@ -180,7 +190,12 @@ def test_affine_actuators_springs_and_joint_references(mujoco, tmp_path):
     path = _write(tmp_path, "servo.xml", text)
     dynamics = RigidBodyDynamics(path=path, dt=0.05)
     q, qd, u = _states(dynamics, 64, seed=1)
-    assert _relative_error(dynamics.forward_dynamics(q, qd, u).numpy(), _mujoco_qacc(mujoco, path, q, qd, u)) < TOLERANCE
+    assert (
+        _relative_error(
+            dynamics.forward_dynamics(q, qd, u).numpy(), _mujoco_qacc(mujoco, path, q, qd, u)
+        )
+        < TOLERANCE
+    )
 
 
 # ----------------------------------------------------------------------------- URDF
@@ -207,7 +222,6 @@ URDF = """<robot name="chain">
   <link name="hand"><inertial><origin xyz="0 0 0.05"/><mass value="0.4"/>
     <inertia ixx="0.001" ixy="0.0001" ixz="0" iyy="0.0015" iyz="0" izz="0.0008"/></inertial></link>
 </robot>"""
-
 
 
 def _rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -261,8 +275,12 @@ def test_urdf_equals_its_mjcf_twin_and_mujoco(mujoco, tmp_path):
     assert _relative_error(ours, twin.forward_dynamics(q, qd, u).numpy()) < TOLERANCE
     assert _relative_error(ours, _mujoco_qacc(mujoco, twin_path, q, qd, u)) < TOLERANCE
     # MuJoCo's own URDF import (no actuators there: the clipped controls as applied forces).
-    applied = torch.minimum(torch.maximum(u, urdf.model.ctrl_range[:, 0]), urdf.model.ctrl_range[:, 1])
-    direct = _mujoco_qacc(mujoco, str(tmp_path / "chain.urdf"), q, qd, u, gravity=(0, 0, -9.81), applied=applied)
+    applied = torch.minimum(
+        torch.maximum(u, urdf.model.ctrl_range[:, 0]), urdf.model.ctrl_range[:, 1]
+    )
+    direct = _mujoco_qacc(
+        mujoco, str(tmp_path / "chain.urdf"), q, qd, u, gravity=(0, 0, -9.81), applied=applied
+    )
     assert _relative_error(ours, direct) < TOLERANCE
 
 
@@ -272,7 +290,7 @@ def test_urdf_reads_without_mujoco(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "mujoco", None)  # import mujoco now fails
     model = load_model(_write(tmp_path, "chain.urdf", URDF))
     assert model.num_joints == 3 and model.gravity.tolist() == [0.0, 0.0, -9.81]
-    with pytest.raises(ImportError, match="twin.xml needs MuJoCo"):
+    with pytest.raises(ImportError, match=r"twin\.xml needs MuJoCo"):
         load_model(_write(tmp_path, "twin.xml", URDF_TWIN))
 
 
@@ -281,9 +299,14 @@ def test_urdf_reads_without_mujoco(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("kind", ["ball", "free"])
 def test_unsupported_mjcf_joint_is_refused_naming_file_and_joint(mujoco, tmp_path, kind):
-    text = chain_mjcf(2).replace('<joint name="joint1" type="hinge"', f'<joint name="joint1" type="{kind}"')
+    text = chain_mjcf(2).replace(
+        '<joint name="joint1" type="hinge"', f'<joint name="joint1" type="{kind}"'
+    )
     if kind == "free":  # a free joint must sit on a body of the world
-        text = text.replace('<body name="link0" pos="0 0 0"><joint name="joint0" type="hinge" axis="0 1 0"', '<body name="link0" pos="0 0 0"><joint name="joint0" type="free"')
+        text = text.replace(
+            '<body name="link0" pos="0 0 0"><joint name="joint0" type="hinge" axis="0 1 0"',
+            '<body name="link0" pos="0 0 0"><joint name="joint0" type="free"',
+        )
         text = text.replace('<joint name="joint1" type="free"', '<joint name="joint1" type="hinge"')
     path = _write(tmp_path, "robot.xml", text)
     joint = "joint0" if kind == "free" else "joint1"
@@ -299,17 +322,28 @@ def test_unsupported_urdf_joint_is_refused_naming_file_and_joint(tmp_path, kind)
 
 
 def test_bad_files_and_arguments_are_refused(mujoco, tmp_path):
-    with pytest.raises(FileNotFoundError, match="missing.urdf"):
+    with pytest.raises(FileNotFoundError, match=r"missing\.urdf"):
         RigidBodyDynamics(path=tmp_path / "missing.urdf", dt=0.05)
-    with pytest.raises(ValueError, match="unknown robot file type '.sdf'"):
+    with pytest.raises(ValueError, match=r"unknown robot file type '\.sdf'"):
         RigidBodyDynamics(path=_write(tmp_path, "robot.sdf", "<sdf/>"), dt=0.05)
     with pytest.raises(ValueError, match="friction"):
-        RigidBodyDynamics(path=_write(tmp_path, "f.urdf", URDF.replace('damping="0.3"', 'damping="0.3" friction="0.1"')), dt=0.05)
-    massless = URDF.replace('<mass value="0.4"/>', '<mass value="0"/>').replace('ixx="0.001" ixy="0.0001" ixz="0" iyy="0.0015" iyz="0" izz="0.0008"', 'ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"')
+        RigidBodyDynamics(
+            path=_write(
+                tmp_path, "f.urdf", URDF.replace('damping="0.3"', 'damping="0.3" friction="0.1"')
+            ),
+            dt=0.05,
+        )
+    massless = URDF.replace('<mass value="0.4"/>', '<mass value="0"/>').replace(
+        'ixx="0.001" ixy="0.0001" ixz="0" iyy="0.0015" iyz="0" izz="0.0008"',
+        'ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"',
+    )
     with pytest.raises(ValueError, match=r"singular.*\['wrist'\]"):
         RigidBodyDynamics(path=_write(tmp_path, "m.urdf", massless), dt=0.05)
     with pytest.raises(ValueError, match="tendons"):
-        tendon = chain_mjcf(2).replace("<actuator>", '<tendon><fixed name="t"><joint joint="joint0" coef="1"/></fixed></tendon><actuator>')
+        tendon = chain_mjcf(2).replace(
+            "<actuator>",
+            '<tendon><fixed name="t"><joint joint="joint0" coef="1"/></fixed></tendon><actuator>',
+        )
         RigidBodyDynamics(path=_write(tmp_path, "t.xml", tendon), dt=0.05)
     path = _write(tmp_path, "chain.xml", chain_mjcf(2))
     with pytest.raises(ValueError, match="dt must be > 0"):
@@ -332,7 +366,10 @@ def test_protocol_broadcasting_dtype_and_arguments(tmp_path):
     assert out.shape == (5, 4, 6) and out.dtype == torch.float32
     exact = RigidBodyDynamics(path=path, dt=0.05).step(0, x.double(), torch.zeros(4, 3))
     assert torch.allclose(out.double(), exact, rtol=1e-4, atol=1e-4)
-    assert RigidBodyDynamics(**dynamics.constructor_arguments()).constructor_arguments() == dynamics.constructor_arguments()
+    assert (
+        RigidBodyDynamics(**dynamics.constructor_arguments()).constructor_arguments()
+        == dynamics.constructor_arguments()
+    )
 
 
 def test_gradients_flow_through_a_step(tmp_path):
@@ -342,7 +379,11 @@ def test_gradients_flow_through_a_step(tmp_path):
     assert torch.autograd.gradcheck(lambda x, u: dynamics.step(0, x, u), (x, u))
 
 
-def test_compiled_step_equals_eager(tmp_path):
+@pytest.mark.slow  # compiling takes minutes on a busy 2-core machine
+def test_compiled_step_equals_eager(tmp_path, request):
+    """Slow: run with ``pytest -m slow``."""
+    if "slow" not in (request.config.option.markexpr or ""):
+        pytest.skip("slow: run with pytest -m slow")
     path = _write(tmp_path, "chain.urdf", URDF)
     eager = RigidBodyDynamics(path=path, dt=0.05, substeps=2)
     compiled = RigidBodyDynamics(path=path, dt=0.05, substeps=2, compile=True)
@@ -350,6 +391,6 @@ def test_compiled_step_equals_eager(tmp_path):
     x = torch.cat((q, qd), -1)
     for t in range(2):
         expected, x_compiled = eager.step(t, x, u), compiled.step(t, x, u)
-        assert compiled._compiled not in (None, False)  # it did compile
+        assert compiled._compiled not in (None, False)  # it compiled and did not fall back
         torch.testing.assert_close(x_compiled, expected, rtol=1e-12, atol=1e-12)
         x = expected

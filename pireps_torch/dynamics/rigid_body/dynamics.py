@@ -65,16 +65,12 @@ def load_model(
     return model
 
 
-def _advance(
-    c: TreeTensors, x: torch.Tensor, u: torch.Tensor, substeps: int, h: float
-) -> torch.Tensor:
-    """One control step: ``substeps`` semi-implicit Euler steps; x (B, 2n), u (B, k) → (B, 2n)."""
-    n = x.shape[-1] // 2
-    q, qd = x[:, :n], x[:, n:]
-    for _ in range(substeps):
-        qd = qd + h * forward_dynamics(c, q, qd, joint_torque(c, q, qd, u))
-        q = q + h * qd
-    return torch.cat((q, qd), -1)
+def _substep(
+    c: TreeTensors, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor, h: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One semi-implicit Euler step of h; q, qd (B, n), u (B, k) → (q, qd)."""
+    qd = qd + h * forward_dynamics(c, q, qd, joint_torque(c, q, qd, u))
+    return q + h * qd, qd
 
 
 class RigidBodyDynamics:
@@ -91,8 +87,9 @@ class RigidBodyDynamics:
         gravity: world-frame gravity in m/s²; None keeps the file's (URDF: (0, 0, −9.81)).
         dtype: floating dtype of every computation.
         device: device of every computation.
-        compile: run each control step's substep loop through ``torch.compile`` (compiles on
-            the first step; if compiling fails a warning is logged and the step runs eagerly).
+        compile: run each substep through ``torch.compile`` (compiled once, for any batch size,
+            on the first step: minutes on a busy 2-core machine; if compiling fails a warning
+            is logged and the steps run eagerly). Steps that need gradients run eagerly.
     """
 
     def __init__(
@@ -212,19 +209,32 @@ class RigidBodyDynamics:
         Returns:
             x_{t+1}, shape (..., 2n) with the broadcast leading dimensions.
         """
+        n = self.num_joints
         batch, (x, u) = self._flat(x, u, sizes=(self.state_dim, self.action_dim))
+        q, qd = x[:, :n], x[:, n:]
         h = self.dt / self.substeps
+        for _ in range(self.substeps):
+            q, qd = self._substep_fn(x, u)(self._tensors, q, qd, u, h)
+        return torch.cat((q, qd), -1).reshape(*batch, self.state_dim)
+
+    def _substep_fn(self, x: torch.Tensor, u: torch.Tensor):
+        """`_substep`, compiled once (dynamic batch size) when ``compile`` and no gradient."""
         needs_grad = torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
-        if self.compile and not needs_grad and self._compiled is not False:
-            try:
-                if self._compiled is None:
-                    self._compiled = torch.compile(_advance, dynamic=True)
-                out = self._compiled(self._tensors, x, u, self.substeps, h)
-                return out.reshape(*batch, self.state_dim)
-            except Exception as error:  # noqa: BLE001 - any failure means: run eagerly
-                self._compiled = False
-                log.warning(
-                    "torch.compile of the rigid-body substep loop failed (%s: %s); running eagerly",
-                    type(error).__name__, str(error).splitlines()[0] if str(error) else "",
-                )  # fmt: skip
-        return _advance(self._tensors, x, u, self.substeps, h).reshape(*batch, self.state_dim)
+        if not self.compile or needs_grad or self._compiled is False:
+            return _substep
+        if self._compiled is None:
+            compiled = torch.compile(_substep, dynamic=True)
+
+            def guarded(*args):
+                try:
+                    return compiled(*args)
+                except Exception as error:  # noqa: BLE001 - any failure means: run eagerly
+                    self._compiled = False
+                    log.warning(
+                        "torch.compile of the rigid-body substep failed (%s: %s); running eagerly",
+                        type(error).__name__, str(error).splitlines()[0] if str(error) else "",
+                    )  # fmt: skip
+                    return _substep(*args)
+
+            self._compiled = guarded
+        return self._compiled
