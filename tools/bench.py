@@ -20,6 +20,10 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
 - ``iteration``: seconds per phase of one step-based PI-REPS iteration, double link, N = 800.
 - ``train``: wall time of the default ``pireps-train`` run (100 iterations, evaluations,
   logging, checkpoints), eager and with ``task.compile=true`` (compile time included).
+- ``rbd``: the torch-native rigid-body dynamics (`RigidBodyDynamics`) of gymnasium's 7-DoF
+  Pusher arm beside MuJoCo on the same model at N = 800 and 80 000: forward dynamics against
+  ``mj_forward`` in a loop, one control step (10 substeps) against ``mujoco.rollout``, eager
+  and ``torch.compile``d, with the ratios and the largest relative difference from MuJoCo.
 - ``scaling``: iteration time and peak memory against N (1e2 … 1e5, double link) and against
   the number of links (2, 4, 7; N = 800), each point the median of ``--scaling-processes``
   fresh processes (default 3) that all time the same (second) iteration, with the fastest
@@ -49,7 +53,7 @@ import time
 from pathlib import Path
 
 HORIZON = 70
-SECTIONS = ("rollout", "dual", "iteration", "train", "scaling")
+SECTIONS = ("rollout", "dual", "iteration", "train", "scaling", "rbd")
 
 
 def _preparse() -> argparse.Namespace:
@@ -488,6 +492,119 @@ def bench_scaling(device: str, samples: list[int]) -> None:
               + "; ".join(growth) + "\n")
 
 
+# ----------------------------------------------------------------------------- rigid-body arm
+
+
+def _pusher_arm_xml() -> str | None:
+    """Gymnasium's Pusher arm alone (7 hinges; the object and goal bodies removed) as MJCF
+    text, set up so that MuJoCo's step is our discrete map: Euler (semi-implicit) without
+    eulerdamp, no contacts or joint limits, gravity along −z. None without mujoco/gymnasium."""
+    try:
+        import gymnasium
+        import mujoco
+    except ImportError:
+        return None
+    path = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "pusher_v5.xml"
+    spec = mujoco.MjSpec.from_file(str(path))
+    for name in ("object", "goal"):
+        spec.delete(spec.body(name))
+    flags = mujoco.mjtDisableBit
+    spec.option.disableflags |= int(flags.mjDSBL_CONTACT | flags.mjDSBL_LIMIT | flags.mjDSBL_EULERDAMP)
+    spec.option.gravity = [0.0, 0.0, -9.81]
+    spec.option.timestep = 0.005
+    return spec.to_xml()
+
+
+def bench_rbd(device: str, repeats: int, quick: bool, compiled: bool) -> None:
+    """The torch-native 7-DoF arm (RigidBodyDynamics) beside MuJoCo on the same model.
+
+    Forward dynamics: q̈ at N random states and controls, ours batched against mj_forward in
+    a Python loop (one MjData, the loop's overhead included: that is what a caller pays).
+    One control step: 10 semi-implicit Euler substeps of 5 ms, ours against mujoco.rollout
+    (2 threads). Ratios are MuJoCo's time over ours (> 1: ours faster), all from this run.
+    """
+    xml = _pusher_arm_xml()
+    if xml is None:
+        print("## Rigid-body arm: skipped (needs mujoco and gymnasium)\n")
+        return
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    from pireps_torch.dynamics.rigid_body import RigidBodyDynamics
+
+    sizes = (800,) if quick else (800, 80_000)
+    substeps = 10
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "pusher_arm.xml"
+        path.write_text(xml)
+        arm = {
+            fused: RigidBodyDynamics(path=path, dt=substeps * 0.005, substeps=substeps,
+                                     device=device, compile=fused)
+            for fused in ((False, True) if compiled else (False,))
+        }  # fmt: skip
+        model = mujoco.MjModel.from_xml_path(str(path))
+    data = mujoco.MjData(model)
+    pool = [mujoco.MjData(model) for _ in range(2)]
+    n, k = model.nv, model.nu
+    print(f"## Rigid-body arm: gymnasium's Pusher arm, {n} hinges, float64, device {device}\n")
+    rows, compile_rows = [], []
+    for num in sizes:
+        g = np.random.default_rng(num)
+        q = g.uniform(-np.pi, np.pi, (num, n))
+        qd = g.normal(0.0, 2.0, (num, n))
+        u = g.uniform(-3.0, 3.0, (num, k))  # beyond the ±2 ctrlrange: the clip is exercised
+
+        def mj_forward_loop():
+            out = np.empty((num, n))
+            for i in range(num):
+                data.qpos[:], data.qvel[:], data.ctrl[:] = q[i], qd[i], u[i]
+                mujoco.mj_forward(model, data)
+                out[i] = data.qacc
+            return out
+
+        state = np.zeros((num, mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
+        state[:, 1 : 1 + n], state[:, 1 + n : 1 + 2 * n] = q, qd
+        control = np.ascontiguousarray(np.repeat(u[:, None], substeps, axis=1))
+
+        def mj_step():
+            out, _ = mj_rollout.rollout(model, pool, state, control)
+            return out[:, -1, 1 : 1 + 2 * n]
+
+        mj_rollout.rollout(model, pool, state[:8], control[:8])  # warm the thread pool
+        mj_reps = 1 if num > 10_000 else repeats
+        mj_acc, mj_next = mj_forward_loop(), mj_step()
+        mj_times = {"q̈": _median_time(mj_forward_loop, mj_reps, "cpu"),
+                    "step": _median_time(mj_step, mj_reps, "cpu")}  # fmt: skip
+        tq, tqd, tu = (torch.from_numpy(a).to(device) for a in (q, qd, u))
+        x = torch.cat((tq, tqd), -1)
+        for fused, dynamics in arm.items():
+            calls = {
+                "q̈": lambda d=dynamics: d.forward_dynamics(tq, tqd, tu),
+                "step": lambda d=dynamics: d.step(0, x, tu),
+            }
+            first, _ = _clock(calls["step"], device)
+            for what, call in calls.items():
+                ours = call().cpu().numpy()
+                reference = mj_acc if what == "q̈" else mj_next
+                scale = np.abs(reference).max(-1).clip(min=1e-300)
+                error = float((np.abs(ours - reference).max(-1) / scale).max())
+                steady = _median_time(call, repeats, device)
+                label = "ours, torch.compile" if fused else "ours, eager"
+                if not fused:
+                    mj_label = "mj_forward loop (1 thread)" if what == "q̈" else "mujoco.rollout (2 threads)"
+                    rows.append([what, f"{num:,}", mj_label, f"{mj_times[what] * 1e3:.1f}",
+                                 _rate(num / mj_times[what]), "1.0×", "–"])  # fmt: skip
+                rows.append([what, f"{num:,}", label, f"{steady * 1e3:.1f}", _rate(num / steady),
+                             f"{mj_times[what] / steady:.2f}×", f"{error:.1e}"])  # fmt: skip
+                if fused and what == "step":
+                    compile_rows.append([f"{num:,}", f"{first - steady:.1f}"])
+    _table(["quantity", "N", "simulator", "ms", "states/s", "speed vs MuJoCo",
+            "max relative \\|Δ\\| vs MuJoCo"], rows)  # fmt: skip
+    if compile_rows:
+        print("torch.compile of the arm's substep: the first step's extra seconds:\n")
+        _table(["N", "compile s"], compile_rows)
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -511,6 +628,8 @@ def main() -> None:
         bench_iteration(ARGS.device, ARGS.repeats, compiled)
     if "train" in sections and not ARGS.quick:
         bench_train(ARGS.device, compiled)
+    if "rbd" in sections:
+        bench_rbd(ARGS.device, ARGS.repeats, ARGS.quick, compiled)
     if "scaling" in sections:
         samples = [int(s) for s in ARGS.scaling_samples.split(",")]
         bench_scaling(ARGS.device, [s for s in samples if s <= 10_000] if ARGS.quick else samples)
