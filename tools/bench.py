@@ -515,6 +515,33 @@ def _pusher_arm_xml() -> str | None:
     return spec.to_xml()
 
 
+def _mujoco_arm(model, data, pool, q, qd, u, substeps: int):
+    """MuJoCo's q̈ (mj_forward in a loop) and one control step (mujoco.rollout) at the states
+    q, qd (N, n) under controls u (N, k): two callables and rollout's inputs."""
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
+    num, n = q.shape
+
+    def forward_loop():
+        out = np.empty((num, n))
+        for i in range(num):
+            data.qpos[:], data.qvel[:], data.ctrl[:] = q[i], qd[i], u[i]
+            mujoco.mj_forward(model, data)
+            out[i] = data.qacc
+        return out
+
+    state = np.zeros((num, mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
+    state[:, 1 : 1 + n], state[:, 1 + n : 1 + 2 * n] = q, qd
+    control = np.ascontiguousarray(np.repeat(u[:, None], substeps, axis=1))
+
+    def step():
+        out, _ = mj_rollout.rollout(model, pool, state, control)
+        return out[:, -1, 1 : 1 + 2 * n]
+
+    return forward_loop, step, state, control
+
+
 def bench_rbd(device: str, repeats: int, quick: bool, compiled: bool) -> None:
     """The torch-native 7-DoF arm (RigidBodyDynamics) beside MuJoCo on the same model.
 
@@ -554,22 +581,7 @@ def bench_rbd(device: str, repeats: int, quick: bool, compiled: bool) -> None:
         qd = g.normal(0.0, 2.0, (num, n))
         u = g.uniform(-3.0, 3.0, (num, k))  # beyond the ±2 ctrlrange: the clip is exercised
 
-        def mj_forward_loop():
-            out = np.empty((num, n))
-            for i in range(num):
-                data.qpos[:], data.qvel[:], data.ctrl[:] = q[i], qd[i], u[i]
-                mujoco.mj_forward(model, data)
-                out[i] = data.qacc
-            return out
-
-        state = np.zeros((num, mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)))
-        state[:, 1 : 1 + n], state[:, 1 + n : 1 + 2 * n] = q, qd
-        control = np.ascontiguousarray(np.repeat(u[:, None], substeps, axis=1))
-
-        def mj_step():
-            out, _ = mj_rollout.rollout(model, pool, state, control)
-            return out[:, -1, 1 : 1 + 2 * n]
-
+        mj_forward_loop, mj_step, state, control = _mujoco_arm(model, data, pool, q, qd, u, substeps)
         mj_rollout.rollout(model, pool, state[:8], control[:8])  # warm the thread pool
         mj_reps = 1 if num > 10_000 else repeats
         mj_acc, mj_next = mj_forward_loop(), mj_step()
@@ -578,10 +590,13 @@ def bench_rbd(device: str, repeats: int, quick: bool, compiled: bool) -> None:
         tq, tqd, tu = (torch.from_numpy(a).to(device) for a in (q, qd, u))
         x = torch.cat((tq, tqd), -1)
         for fused, dynamics in arm.items():
-            calls = {
-                "q̈": lambda d=dynamics: d.forward_dynamics(tq, tqd, tu),
-                "step": lambda d=dynamics: d.step(0, x, tu),
-            }
+            # compile: the step only (forward_dynamics stays eager)
+            calls = {"step": lambda d=dynamics, x=x, tu=tu: d.step(0, x, tu)}
+            if not fused:
+                calls = {
+                    "q̈": lambda d=dynamics, q=tq, qd=tqd, u=tu: d.forward_dynamics(q, qd, u),
+                    **calls,
+                }
             first, _ = _clock(calls["step"], device)
             for what, call in calls.items():
                 ours = call().cpu().numpy()

@@ -211,7 +211,8 @@ class RigidBodyDynamics:
         """
         n = self.num_joints
         batch, (x, u) = self._flat(x, u, sizes=(self.state_dim, self.action_dim))
-        q, qd = x[:, :n], x[:, n:]
+        # Contiguous copies: the compiled substep then sees the same strides on every call.
+        q, qd = x[:, :n].contiguous(), x[:, n:].contiguous()
         h = self.dt / self.substeps
         for _ in range(self.substeps):
             q, qd = self._substep_fn(x, u)(self._tensors, q, qd, u, h)
