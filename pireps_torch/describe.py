@@ -144,6 +144,7 @@ def builtin_classes() -> dict[str, type]:
         tasks.ObstacleTask,
         dynamics.NLinkPendulum,
         dynamics.LinearGaussianDynamics,
+        dynamics.RigidBodyDynamics,
         algorithms.PIREPS,
         algorithms.PI2,
         algorithms.PIREPSModelBased,

@@ -5,6 +5,7 @@ from .ensemble import EnsembleDynamics, MLPEnsemble, fit_ensemble
 from .learned import LearnedLinearDynamics, LinearModels, ModelDynamics, fit_linear_models
 from .linear import LinearGaussianDynamics
 from .nlink import NLinkPendulum
+from .rigid_body import RigidBodyDynamics, RigidBodyModel
 
 __all__ = [
     "Dynamics",
@@ -17,6 +18,8 @@ __all__ = [
     "MLPEnsemble",
     "ModelDynamics",
     "NLinkPendulum",
+    "RigidBodyDynamics",
+    "RigidBodyModel",
     "fit_ensemble",
     "fit_linear_models",
 ]
