@@ -1,0 +1,23 @@
+# The acrobot of dm_control's suite (only the elbow is actuated, |ctrl| <= 1, gear 2: 2 N·m),
+# swung up from hanging down: dm_control's own reward shape, the tip's distance to the
+# model's target site (0, 0, 4) on every state (a quadratic cost here), and the paper's
+# success test on the final states (ALGORITHM.md §5): the tip within 0.2 m RMS of the target
+# over the last 20 states (1 s). Needs dm_control installed (pip install
+# 'pireps_torch[robots]'); docs/robots.md.
+defaults:
+  - mujoco
+  - _self_
+
+model: pkg://dm_control/suite/acrobot.xml
+frame_skip: 10              # the model's RK4 at 0.01 s: dt = 0.1 s
+horizon: 100                # 10 s, dm_control's time limit (2 N·m pumps for several swings)
+end_effector: tip
+target: target              # the site at the top, (0, 0, 4)
+target_weight: 100.0
+reward_steps: 101           # every state
+noise_std: 0.1              # per-step std 0.1/√0.1 = 0.32 of the ±1 ctrl range
+initial_qpos: {shoulder: 3.141592653589793}  # hanging down
+initial_spread: 0.05
+initial_velocity_spread: 0.1
+success_threshold: 0.2      # m, dm_control's target radius
+success_steps: 20
