@@ -28,6 +28,12 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
   drift in the machine's speed does not favour one N; the growth of the time per sample
   from one N to the next is printed under the table.
 
+- ``mujoco``: closed-loop batched MuJoCo rollouts (`pireps_torch.dynamics.mujoco`, one
+  ``mujoco.rollout`` call per control step with the feedback in between) at N = 800 against
+  one open-loop ``mujoco.rollout`` call of the same controls (the upper bound) and a naive
+  Python ``mj_step`` loop, as ratios from one run: the double link as MJCF, gymnasium's
+  pusher arm and dm_control's acrobot where those packages are installed.
+
 mujoco and scipy are needed only for the reference rows (``pip install -e '.[bench]'``);
 without them those rows say so. Timings are medians of ``--repeats`` runs after a warm-up.
 """
@@ -49,7 +55,7 @@ import time
 from pathlib import Path
 
 HORIZON = 70
-SECTIONS = ("rollout", "dual", "iteration", "train", "scaling")
+SECTIONS = ("rollout", "dual", "iteration", "train", "scaling", "mujoco")
 
 
 def _preparse() -> argparse.Namespace:
@@ -233,6 +239,132 @@ def bench_rollouts(device: str, repeats: int, quick: bool, compiled: bool) -> No
               "compiled dynamics have paid for it:\n")
         _table(["chain", "N", "dtype", "compile s", "eager rollout s", "compiled rollout s",
                 "break-even rollouts"], compile_rows)
+
+
+# ----------------------------------------------------------------------------- mujoco
+
+# The MuJoCo models timed: (name in the table, conf/task/<config>.yaml).
+MUJOCO_MODELS = (
+    ("double link (MJCF)", "double_link_mujoco"),
+    ("pusher arm, 7 DoF", "pusher_reach"),
+    ("acrobot (dm_control)", "acrobot"),
+)
+
+
+def _mujoco_task(config: str):
+    """The RobotTask of conf/task/<config>.yaml, or None when its model's package is missing."""
+    from omegaconf import OmegaConf
+
+    from pireps_torch.tasks.robot import RobotTask
+    from pireps_torch.validation import ConfigError
+
+    conf = Path(__file__).resolve().parents[1] / "conf" / "task"
+    keys = OmegaConf.to_container(OmegaConf.load(conf / "mujoco.yaml"))
+    keys.update(OmegaConf.to_container(OmegaConf.load(conf / f"{config}.yaml")))
+    for key in ("_target_", "defaults", "dtype", "device"):
+        keys.pop(key, None)
+    try:
+        return RobotTask(**keys)
+    except ConfigError as err:
+        print(f"({config}: {err})\n")
+        return None
+
+
+def _naive_mj_step_loop(task, policy, x0, noise) -> np.ndarray:
+    """The plain Python loop: per trajectory and control step, the feedback in numpy and
+    ``frame_skip`` calls of ``mujoco.mj_step``."""
+    import mujoco
+
+    dyn = task.dynamics
+    model, fs = dyn.model, dyn.frame_skip
+    nq, nv = dyn.nq, dyn.nv
+    low, high = dyn._ctrl_low64.numpy(), dyn._ctrl_high64.numpy()
+    offset, gain = policy.offset.numpy(), policy.gain.numpy()
+    x0, noise = x0.numpy(), noise.numpy()
+    final = np.empty_like(x0)
+    for i in range(x0.shape[0]):
+        data = mujoco.MjData(model)
+        x = x0[i]
+        for t in range(noise.shape[0]):
+            data.qpos[:], data.qvel[:], data.act[:] = x[:nq], x[nq : nq + nv], x[nq + nv :]
+            data.qacc_warmstart[:] = 0.0
+            data.ctrl[:] = np.clip(offset[t] + gain[t] @ x + noise[t, i], low, high)
+            for _ in range(fs):
+                mujoco.mj_step(model, data)
+            x = np.concatenate((data.qpos, data.qvel, data.act))
+        final[i] = x
+    return final
+
+
+def _mujoco_rows(name: str, config: str, num: int, repeats: int) -> list[list[str]]:
+    """The four rows of one model (none when its package is missing)."""
+    rows: list[list[str]] = []
+    task = _mujoco_task(config)
+    if task is None:
+        return rows
+    dyn, horizon = task.dynamics, task.horizon
+    policy = LinearGaussianPolicy(horizon=horizon, state_dim=task.state_dim,
+                                  action_dim=task.action_dim)
+    gen = torch.Generator().manual_seed(0)
+    policy.gain.normal_(generator=gen).mul_(0.01)
+    traj = rollout(task, policy, num, generator=torch.Generator().manual_seed(1),
+                   deterministic=True)  # ũ = μ_t(x) + ε: the loops below recompute μ_t
+    x0, noise = traj.states[0], traj.noise  # ε, (T, N, m)
+
+    def closed_loop():
+        x = x0
+        for t in range(horizon):
+            x = dyn.step(t, x, policy.mean(t, x) + noise[t])
+        return x
+
+    control = np.ascontiguousarray(np.repeat(
+        dyn.saturate(traj.controls).numpy().transpose(1, 0, 2), dyn.frame_skip, axis=1))
+    state0 = dyn.full_states(0, x0.numpy())
+    models = [dyn.model] * num
+    out = np.empty((num, horizon * dyn.frame_skip, dyn.nstate))
+    sensors = np.empty((num, horizon * dyn.frame_skip, dyn.model.nsensordata))
+
+    def open_loop():
+        dyn._pool.rollout(models, dyn._data, state0, control, skip_checks=True,
+                          nstep=horizon * dyn.frame_skip, state=out, sensordata=sensors)
+        return out
+
+    full = _median_time(lambda: rollout(task, policy, num, generator=gen), repeats, "cpu")
+    closed = _median_time(closed_loop, repeats, "cpu")
+    opened = _median_time(open_loop, repeats, "cpu")
+    naive, final = _clock(lambda: _naive_mj_step_loop(task, policy, x0, noise), "cpu")
+    gap_open = float(np.abs(out[:, -1, 1:] - closed_loop().numpy()).max())
+    gap_naive = float(np.abs(final - closed_loop().numpy()).max())
+    steps = num * horizon
+    label = f"{name}, T = {horizon} × {dyn.frame_skip}"
+    for method, seconds, gap in (
+        ("`mujoco.rollout` open loop, one call", opened, "–"),
+        ("closed loop, `MujocoDynamics.step` per control step", closed, f"{gap_open:.0e}"),
+        ("closed loop, full `rollout` (noise, densities, rewards)", full, "–"),
+        ("naive Python `mj_step` loop, closed loop", naive, f"{gap_naive:.0e}"),
+    ):
+        rows.append([label, method, _rate(steps / seconds), f"{opened / seconds:.2f}×", gap])
+    return rows
+
+
+def bench_mujoco(repeats: int, quick: bool, num: int = 800) -> None:
+    """Closed-loop batched MuJoCo rollouts against one open-loop ``mujoco.rollout`` call of
+    the same controls (the upper bound) and a naive Python ``mj_step`` loop, at N = 800."""
+    try:
+        from pireps_torch.dynamics.mujoco import default_threads
+    except ImportError:
+        print("## MuJoCo\n\n(mujoco is not installed: pip install -e '.[mujoco]')\n")
+        return
+    threads = default_threads()
+    print(f"## MuJoCo rollouts (N = {num}, float64, {threads} MuJoCo threads)\n")
+    print("Control steps per second (N·T / s) of the same controls three ways; the closed loop "
+          "evaluates the linear feedback in torch between one `mujoco.rollout` call per control "
+          "step, the open loop is one call over all T·frame_skip steps (no feedback possible), "
+          "the naive loop calls `mj_step` from Python per trajectory.\n")
+    rows = []
+    for name, config in MUJOCO_MODELS[:1] if quick else MUJOCO_MODELS:
+        rows += _mujoco_rows(name, config, num, repeats)
+    _table(["model", "rollouts", "control steps/s", "vs open loop", "max \\|Δx_T\\|"], rows)
 
 
 # ----------------------------------------------------------------------------- duals
@@ -511,6 +643,8 @@ def main() -> None:
         bench_iteration(ARGS.device, ARGS.repeats, compiled)
     if "train" in sections and not ARGS.quick:
         bench_train(ARGS.device, compiled)
+    if "mujoco" in sections:
+        bench_mujoco(ARGS.repeats, ARGS.quick)
     if "scaling" in sections:
         samples = [int(s) for s in ARGS.scaling_samples.split(",")]
         bench_scaling(ARGS.device, [s for s in samples if s <= 10_000] if ARGS.quick else samples)
