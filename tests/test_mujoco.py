@@ -4,6 +4,7 @@ models are refused before anything runs."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import subprocess
 import sys
@@ -285,6 +286,25 @@ def test_the_command_line_refuses_a_missing_model_with_exit_code_2(tmp_path):
     assert run.returncode == 2, run.stderr
     assert "task.model: /nonexistent.xml does not exist" in run.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_every_robot_config_builds_or_names_what_it_lacks():
+    from helpers import compose_config
+
+    from pireps_torch.train import build
+
+    with pytest.raises(ConfigError, match=r"task\.model must name an MJCF/URDF file .* got None"):
+        build(compose_config("task=mujoco"))
+    for config, package, dims in (
+        ("double_link_mujoco", "pireps_torch", (4, 2)),
+        ("acrobot", "dm_control", (4, 1)),
+        ("pusher_reach", "gymnasium", (22, 7)),
+    ):
+        if importlib.util.find_spec(package) is None:
+            continue
+        parts = build(compose_config(f"task={config}", "task.nthread=1"))
+        assert (parts["task"].state_dim, parts["task"].action_dim) == dims
+        assert parts["policy"].horizon == parts["task"].horizon
 
 
 def test_a_policy_that_does_not_fit_the_model_is_refused_before_the_run(contact_model):

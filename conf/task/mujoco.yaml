@@ -1,7 +1,7 @@
 # Any MuJoCo model (MJCF or URDF) as a task: pireps-train task=mujoco task.model=<file> ...
 # Keys are RobotTask's constructor arguments (pireps_torch.tasks.robot; docs/robots.md).
 _target_: pireps_torch.tasks.robot.RobotTask
-model: ???                  # a file, or pkg://<installed package>/<path>.xml
+model: null                 # required: a file, or pkg://<installed package>/<path>.xml
 frame_skip: 1               # MuJoCo steps per control step: dt = frame_skip × the model's timestep
 horizon: 100                # T control steps
 nthread: null               # MuJoCo rollout threads (null: the cores this process may use)

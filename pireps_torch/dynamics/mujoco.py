@@ -59,6 +59,10 @@ def resolve_model_path(model: str | os.PathLike) -> Path:
     Raises:
         ConfigError: naming the argument when the file or the package does not exist.
     """
+    if not isinstance(model, (str, os.PathLike)) or not os.fspath(model):
+        raise ConfigError(
+            f"model must name an MJCF/URDF file (a path, or pkg://<package>/<file>.xml), got {model!r}"
+        )
     text = os.fspath(model)
     if not text.startswith(PACKAGE_SCHEME):
         path = Path(text).expanduser()
@@ -157,8 +161,8 @@ class MujocoDynamics:
             check_positive_int("nthread", nthread)
         mujoco = import_mujoco()
         self._mujoco = mujoco
-        self.model_file = os.fspath(model)
         self.model = load_model(model)
+        self.model_file = os.fspath(model)
         self.nstate, na = _state_layout(mujoco, self.model, self.model_file)
         m = self.model
         self.nq, self.nv, self.na, self.nu = m.nq, m.nv, na, m.nu
