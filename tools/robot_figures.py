@@ -143,7 +143,7 @@ def summary(runs: list[Path], name: str) -> None:
     for run in runs:
         metrics = json.loads((run / "metrics.json").read_text())
         finals.append(metrics["final"])
-        walls.append(metrics["wall_time_s"])
+        walls.append(metrics.get("wall_time_total_s", metrics["wall_time_s"]))
     success = ", ".join(f"{f['eval/success_rate']:.2f}" for f in finals)
     error = ", ".join(f"{f['eval/target_error']:.3g}" for f in finals)
     print(
