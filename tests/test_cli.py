@@ -17,7 +17,10 @@ from pireps_torch.cli import build
 from pireps_torch.validation import ConfigError
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
-TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml"))
+# The n-link, linear and obstacle tasks (the MuJoCo robots have their own config tests in
+# test_mujoco.py: their state is not 2 × their controls, and task=mujoco needs a model file).
+ROBOT_TASKS = {"mujoco", "acrobot", "pusher_reach", "double_link_mujoco"}
+TASKS = sorted(p.stem for p in (CONF / "task").glob("*.yaml") if p.stem not in ROBOT_TASKS)
 ALGORITHMS = sorted(p.stem for p in (CONF / "algorithm").glob("*.yaml"))
 POLICIES = sorted(p.stem for p in (CONF / "policy").glob("*.yaml"))
 
