@@ -142,6 +142,7 @@ def builtin_classes() -> dict[str, type]:
         tasks.SwingUpTask,
         tasks.LinearQuadraticTask,
         tasks.ObstacleTask,
+        tasks.RobotTask,
         dynamics.NLinkPendulum,
         dynamics.LinearGaussianDynamics,
         dynamics.RigidBodyDynamics,

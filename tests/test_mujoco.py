@@ -277,7 +277,7 @@ def test_the_command_line_refuses_a_missing_model_with_exit_code_2(tmp_path):
     cmd = [
         sys.executable,
         "-m",
-        "pireps_torch.train",
+        "pireps_torch.cli",
         "task=mujoco",
         "task.model=/nonexistent.xml",
         f"hydra.run.dir={tmp_path / 'run'}",
@@ -291,7 +291,7 @@ def test_the_command_line_refuses_a_missing_model_with_exit_code_2(tmp_path):
 def test_every_robot_config_builds_or_names_what_it_lacks():
     from helpers import compose_config
 
-    from pireps_torch.train import build
+    from pireps_torch.cli import build
 
     with pytest.raises(ConfigError, match=r"task\.model must name an MJCF/URDF file .* got None"):
         build(compose_config("task=mujoco"))
@@ -310,7 +310,7 @@ def test_every_robot_config_builds_or_names_what_it_lacks():
 def test_a_policy_that_does_not_fit_the_model_is_refused_before_the_run(contact_model):
     from helpers import compose_config
 
-    from pireps_torch.train import build
+    from pireps_torch.cli import build
 
     cfg = compose_config(
         "task=mujoco",

@@ -178,6 +178,10 @@ class MujocoDynamics:
         kw = {"dtype": self.dtype, "device": self.device}
         self.ctrl_low = torch.as_tensor(low, **kw)
         self.ctrl_high = torch.as_tensor(high, **kw)
+        # The Dynamics protocol's symmetric limit, where the ctrlranges are one (±limit on
+        # every actuator); otherwise None, and `saturate` is the clip to ctrlrange.
+        symmetric = bool(limited.all()) and np.array_equal(low, -high)
+        self.torque_limit = self.ctrl_high.clone() if symmetric else None
         self._ctrl_low64 = torch.as_tensor(low, dtype=torch.float64)
         self._ctrl_high64 = torch.as_tensor(high, dtype=torch.float64)
         self.nthread = default_threads() if nthread is None else nthread

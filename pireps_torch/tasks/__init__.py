@@ -10,12 +10,14 @@ from pireps_torch.tasks.base import (
 )
 from pireps_torch.tasks.bimodal import ObstacleTask
 from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_integrator
+from pireps_torch.tasks.robot import RobotTask
 from pireps_torch.tasks.swingup import SwingUpTask
 
 __all__ = [
     "HasBalanceError",
     "LinearQuadraticTask",
     "ObstacleTask",
+    "RobotTask",
     "SwingUpTask",
     "Task",
     "TaskDefaults",

@@ -260,6 +260,10 @@ class RobotTask:
 
     # ---- the Task protocol ---------------------------------------------------------------
 
+    def saturate(self, u: torch.Tensor) -> torch.Tensor:
+        """The command as the robot applies it: clipped to each actuator's ctrlrange."""
+        return self.dynamics.saturate(u)
+
     @property
     def state_dim(self) -> int:
         return self.dynamics.state_dim

@@ -124,6 +124,11 @@ class RigidBodyDynamics:
         self.state_dim = 2 * self.num_joints
         self.action_dim = self.model.num_actuators
         self._tensors = TreeTensors.of(self.model, self.dtype, self.device)
+        # The Dynamics protocol's symmetric limit where every control range is ±limit (finite);
+        # otherwise None (the ranges still clip ũ inside the step).
+        low, high = self.model.ctrl_range[:, 0], self.model.ctrl_range[:, 1]
+        symmetric = bool(torch.isfinite(high).all()) and torch.equal(low, -high)
+        self.torque_limit = high.to(dtype=self.dtype, device=self.device) if symmetric else None
         self._compiled = None
         self._check_mass_matrix()
 
