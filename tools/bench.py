@@ -56,6 +56,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 HORIZON = 70
@@ -76,7 +77,9 @@ def _preparse() -> argparse.Namespace:
         "--scaling-samples", default="100,1000,10000,100000", help="N of the scaling rows"
     )
     parser.add_argument(
-        "--scaling-processes", type=int, default=3,
+        "--scaling-processes",
+        type=int,
+        default=3,
         help="fresh processes per scaling point (median and best are reported)",
     )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one scaling point
@@ -126,12 +129,18 @@ def _median_time(fn, repeats: int, device: str) -> float:
 
 def _setup(num_links: int, device: str, dtype: str, compile: bool = False):
     task = SwingUpTask(
-        num_links=num_links, torque_limit=5.0 * num_links, device=device, dtype=dtype,
+        num_links=num_links,
+        torque_limit=5.0 * num_links,
+        device=device,
+        dtype=dtype,
         compile=compile,
     )
     policy = LinearGaussianPolicy(
-        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim,
-        device=device, dtype=dtype,
+        horizon=task.horizon,
+        state_dim=task.state_dim,
+        action_dim=task.action_dim,
+        device=device,
+        dtype=dtype,
     )
     return task, policy
 
@@ -157,7 +166,9 @@ def _machine() -> str:
                 break
     except OSError:
         pass
-    load = "n/a" if not hasattr(os, "getloadavg") else "%.2f %.2f %.2f" % os.getloadavg()
+    load = (
+        "n/a" if not hasattr(os, "getloadavg") else "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+    )
     return (
         f"torch {torch.__version__}, Python {platform.python_version()}, {model}, "
         f"{os.cpu_count()} cores, {torch.get_num_threads()} torch threads, load average {load}"
@@ -186,35 +197,49 @@ def bench_rollouts(device: str, repeats: int, quick: bool, compiled: bool) -> No
         for num in sizes:
             # The reference: our float64 controls and x_0, replayed open loop by MuJoCo.
             task, policy = _setup(links, device, "float64")
-            traj = rollout(task, policy, num, generator=torch.Generator(device=device).manual_seed(0))
+            traj = rollout(
+                task, policy, num, generator=torch.Generator(device=device).manual_seed(0)
+            )
             x0, controls = traj.states[0].cpu().numpy(), traj.controls.cpu().numpy()
             mj_rate, agree = None, "n/a"
             if chain is not None:
                 # Chunks of 10 000 rollouts keep MuJoCo's per-substep output (N, 700, nstate)
                 # to a few hundred MB; the inputs are prepared before the clock starts.
                 chunks = [slice(i, i + 10_000) for i in range(0, num, 10_000)]
-                inputs = [(chain.initial_states(x0[c]), chain.controls(controls[:, c]))
-                          for c in chunks]
+                inputs = [
+                    (chain.initial_states(x0[c]), chain.controls(controls[:, c])) for c in chunks
+                ]
                 chain.run(inputs[0][0][:8], inputs[0][1][:8])  # warm the thread pool
                 seconds = []
                 for _ in range(1 if num > 10_000 else repeats):
                     start = time.perf_counter()
-                    parts = [chain.states(chain.run(*inp), x0[c]) for inp, c in zip(inputs, chunks)]
+                    parts = [
+                        chain.states(chain.run(*inp), x0[c])
+                        for inp, c in zip(inputs, chunks, strict=True)
+                    ]
                     seconds.append(time.perf_counter() - start)
                 del inputs
                 reference = torch.from_numpy(np.concatenate(parts, axis=1))  # (T+1, N, 2n)
                 mj_rate = num * HORIZON / statistics.median(seconds)
                 agree = f"{float((reference - traj.states.cpu()).abs().max()):.1e}"
-                rows.append([name, f"{num:,}", "float64", "mujoco.rollout (2 threads)",
-                             _rate(mj_rate), "1.0×", "–"])
+                rows.append(
+                    [
+                        name,
+                        f"{num:,}",
+                        "float64",
+                        "mujoco.rollout (2 threads)",
+                        _rate(mj_rate),
+                        "1.0×",
+                        "–",
+                    ]
+                )
             for dtype in ("float32", "float64"):
                 for fused in (False, True) if compiled else (False,):
                     task, policy = _setup(links, device, dtype, compile=fused)
                     gen = torch.Generator(device=device).manual_seed(1)
-                    first, _ = _clock(lambda: rollout(task, policy, num, generator=gen), device)
-                    steady = _median_time(
-                        lambda: rollout(task, policy, num, generator=gen), repeats, device
-                    )
+                    sample = partial(rollout, task, policy, num, generator=gen)
+                    first, _ = _clock(sample, device)
+                    steady = _median_time(sample, repeats, device)
                     rate = num * HORIZON / steady
                     # Agreement with MuJoCo of this dtype's dynamics under the same controls.
                     if chain is not None:
@@ -223,7 +248,9 @@ def bench_rollouts(device: str, repeats: int, quick: bool, compiled: bool) -> No
                         worst = 0.0
                         for t in range(HORIZON):
                             x = ours.step(t, x, traj.controls[t].to(ours.dtype))
-                            worst = max(worst, float((x.double().cpu() - reference[t + 1]).abs().max()))
+                            worst = max(
+                                worst, float((x.double().cpu() - reference[t + 1]).abs().max())
+                            )
                         agree = f"{worst:.1e}"
                     label = "ours, torch.compile" if fused else "ours, eager"
                     ratio = "–" if mj_rate is None else f"{rate / mj_rate:.1f}×"
@@ -233,16 +260,47 @@ def bench_rollouts(device: str, repeats: int, quick: bool, compiled: bool) -> No
                     else:
                         saved = eager_s - steady
                         even = f"{(first - steady) / saved:.0f}" if saved > 0 else "never"
-                        compile_rows.append([name, f"{num:,}", dtype, f"{first - steady:.1f}",
-                                             f"{eager_s:.3f}", f"{steady:.3f}", even])
-    _table(["chain", "N", "dtype", "simulator", "control steps/s", "vs MuJoCo",
-            "max \\|Δx\\| vs MuJoCo"], rows)
+                        compile_rows.append(
+                            [
+                                name,
+                                f"{num:,}",
+                                dtype,
+                                f"{first - steady:.1f}",
+                                f"{eager_s:.3f}",
+                                f"{steady:.3f}",
+                                even,
+                            ]
+                        )
+    _table(
+        [
+            "chain",
+            "N",
+            "dtype",
+            "simulator",
+            "control steps/s",
+            "vs MuJoCo",
+            "max \\|Δx\\| vs MuJoCo",
+        ],
+        rows,
+    )
     if compile_rows:
-        print("torch.compile: the first rollout's extra seconds (batches below "
-              "8192 and from 8192 on compile separately), and after how many rollouts the "
-              "compiled dynamics have paid for it:\n")
-        _table(["chain", "N", "dtype", "compile s", "eager rollout s", "compiled rollout s",
-                "break-even rollouts"], compile_rows)
+        print(
+            "torch.compile: the first rollout's extra seconds (batches below "
+            "8192 and from 8192 on compile separately), and after how many rollouts the "
+            "compiled dynamics have paid for it:\n"
+        )
+        _table(
+            [
+                "chain",
+                "N",
+                "dtype",
+                "compile s",
+                "eager rollout s",
+                "compiled rollout s",
+                "break-even rollouts",
+            ],
+            compile_rows,
+        )
 
 
 # ----------------------------------------------------------------------------- mujoco
@@ -307,12 +365,14 @@ def _mujoco_rows(name: str, config: str, num: int, repeats: int) -> list[list[st
     if task is None:
         return rows
     dyn, horizon = task.dynamics, task.horizon
-    policy = LinearGaussianPolicy(horizon=horizon, state_dim=task.state_dim,
-                                  action_dim=task.action_dim)
+    policy = LinearGaussianPolicy(
+        horizon=horizon, state_dim=task.state_dim, action_dim=task.action_dim
+    )
     gen = torch.Generator().manual_seed(0)
     policy.gain.normal_(generator=gen).mul_(0.01)
-    traj = rollout(task, policy, num, generator=torch.Generator().manual_seed(1),
-                   deterministic=True)  # ũ = μ_t(x) + ε: the loops below recompute μ_t
+    traj = rollout(
+        task, policy, num, generator=torch.Generator().manual_seed(1), deterministic=True
+    )  # ũ = μ_t(x) + ε: the loops below recompute μ_t
     x0, noise = traj.states[0], traj.noise  # ε, (T, N, m)
 
     def closed_loop():
@@ -321,16 +381,25 @@ def _mujoco_rows(name: str, config: str, num: int, repeats: int) -> list[list[st
             x = dyn.step(t, x, policy.mean(t, x) + noise[t])
         return x
 
-    control = np.ascontiguousarray(np.repeat(
-        dyn.saturate(traj.controls).numpy().transpose(1, 0, 2), dyn.frame_skip, axis=1))
+    control = np.ascontiguousarray(
+        np.repeat(dyn.saturate(traj.controls).numpy().transpose(1, 0, 2), dyn.frame_skip, axis=1)
+    )
     state0 = dyn.full_states(0, x0.numpy())
     models = [dyn.model] * num
     out = np.empty((num, horizon * dyn.frame_skip, dyn.nstate))
     sensors = np.empty((num, horizon * dyn.frame_skip, dyn.model.nsensordata))
 
     def open_loop():
-        dyn._pool.rollout(models, dyn._data, state0, control, skip_checks=True,
-                          nstep=horizon * dyn.frame_skip, state=out, sensordata=sensors)
+        dyn._pool.rollout(
+            models,
+            dyn._data,
+            state0,
+            control,
+            skip_checks=True,
+            nstep=horizon * dyn.frame_skip,
+            state=out,
+            sensordata=sensors,
+        )
         return out
 
     full = _median_time(lambda: rollout(task, policy, num, generator=gen), repeats, "cpu")
@@ -361,10 +430,12 @@ def bench_mujoco(repeats: int, quick: bool, num: int = 800) -> None:
         return
     threads = default_threads()
     print(f"## MuJoCo rollouts (N = {num}, float64, {threads} MuJoCo threads)\n")
-    print("Control steps per second (N·T / s) of the same controls three ways; the closed loop "
-          "evaluates the linear feedback in torch between one `mujoco.rollout` call per control "
-          "step, the open loop is one call over all T·frame_skip steps (no feedback possible), "
-          "the naive loop calls `mj_step` from Python per trajectory.\n")
+    print(
+        "Control steps per second (N·T / s) of the same controls three ways; the closed loop "
+        "evaluates the linear feedback in torch between one `mujoco.rollout` call per control "
+        "step, the open loop is one call over all T·frame_skip steps (no feedback possible), "
+        "the naive loop calls `mj_step` from Python per trajectory.\n"
+    )
     rows = []
     for name, config in MUJOCO_MODELS[:1] if quick else MUJOCO_MODELS:
         rows += _mujoco_rows(name, config, num, repeats)
@@ -409,7 +480,7 @@ def _scipy_duals(values: torch.Tensor, features: torch.Tensor, kl_bound: float) 
     from scipy.special import logsumexp
 
     weights = []
-    for a, phi in zip(values.cpu().numpy(), features.cpu().numpy()):
+    for a, phi in zip(values.cpu().numpy(), features.cpu().numpy(), strict=True):
         n, d = phi.shape
         phi_hat = phi.mean(0)
 
@@ -434,21 +505,38 @@ def _scipy_duals(values: torch.Tensor, features: torch.Tensor, kl_bound: float) 
 def bench_dual(device: str, repeats: int, quick: bool) -> None:
     values, features, eps = _iteration_duals(device)
     horizon, num, dim = features.shape
-    print(f"## The {horizon} step duals of one double-link iteration "
-          f"(N = {num}, {dim} features, |A| up to {float(values.abs().max()):.1e}, float64)\n")
+    print(
+        f"## The {horizon} step duals of one double-link iteration "
+        f"(N = {num}, {dim} features, |A| up to {float(values.abs().max()):.1e}, float64)\n"
+    )
     rows = []
     seconds = _median_time(lambda: solve_dual(values, features, kl_bound=eps), repeats, device)
     sol = solve_dual(values, features, kl_bound=eps)
     kl_err, feat_err = _identity_errors(sol.weights, features, eps, sol.bound_active)
-    rows.append(["ours: batched Newton (default)", f"{seconds:.3f}", "1×", f"{kl_err:.1e}",
-                 f"{feat_err:.1e}", f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}"])
+    rows.append(
+        [
+            "ours: batched Newton (default)",
+            f"{seconds:.3f}",
+            "1×",
+            f"{kl_err:.1e}",
+            f"{feat_err:.1e}",
+            f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}",
+        ]
+    )
     ours = seconds
     try:
         seconds, weights = _clock(lambda: _scipy_duals(values, features, eps), "cpu")
         kl_err, feat_err = _identity_errors(weights, features.cpu(), eps, sol.bound_active.cpu())
-        rows.append(["scipy L-BFGS-B per step, plain (θ, η), analytic gradient",
-                     f"{seconds:.2f}", f"{seconds / ours:.0f}×", f"{kl_err:.1e}",
-                     f"{feat_err:.1e}", "–"])
+        rows.append(
+            [
+                "scipy L-BFGS-B per step, plain (θ, η), analytic gradient",
+                f"{seconds:.2f}",
+                f"{seconds / ours:.0f}×",
+                f"{kl_err:.1e}",
+                f"{feat_err:.1e}",
+                "–",
+            ]
+        )
     except ImportError:
         rows.append(["scipy L-BFGS-B per step", "scipy not installed", "", "", "", ""])
     if not quick:
@@ -456,11 +544,27 @@ def bench_dual(device: str, repeats: int, quick: bool) -> None:
             lambda: solve_dual(values, features, kl_bound=eps, solver="lbfgs"), device
         )
         kl_err, feat_err = _identity_errors(sol.weights, features, eps, sol.bound_active)
-        rows.append(["torch.optim.LBFGS per step (ours, solver=lbfgs, after its fallbacks)", f"{seconds:.2f}",
-                     f"{seconds / ours:.0f}×", f"{kl_err:.1e}", f"{feat_err:.1e}",
-                     f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}"])
-    _table(["solver", "seconds for all", "vs ours", "worst \\|KL − ε\\|", "worst feature error",
-            "max iterations, fallbacks"], rows)
+        rows.append(
+            [
+                "torch.optim.LBFGS per step (ours, solver=lbfgs, after its fallbacks)",
+                f"{seconds:.2f}",
+                f"{seconds / ours:.0f}×",
+                f"{kl_err:.1e}",
+                f"{feat_err:.1e}",
+                f"{int(sol.iterations.max())}, {int(sol.fallback.sum())}",
+            ]
+        )
+    _table(
+        [
+            "solver",
+            "seconds for all",
+            "vs ours",
+            "worst \\|KL − ε\\|",
+            "worst feature error",
+            "max iterations, fallbacks",
+        ],
+        rows,
+    )
 
 
 # ----------------------------------------------------------------------------- iterations
@@ -476,8 +580,10 @@ def _iteration_phases(task, policy, num: int, repeats: int, device: str, warmup:
     phases: dict[str, list[float]] = {"rollout": [], "dual": [], "fit": [], "total": []}
     metrics: dict[str, float] = {}
     for _ in range(repeats):
-        seconds, traj = _clock(lambda: rollout(task, policy, num, generator=gen), device)
-        update, (state, metrics) = _clock(lambda: algorithm.update(task, policy, traj, state), device)
+        seconds, traj = _clock(partial(rollout, task, policy, num, generator=gen), device)
+        update, (state, metrics) = _clock(
+            partial(algorithm.update, task, policy, traj, state), device
+        )
         phases["rollout"].append(seconds)
         phases["dual"].append(metrics["time/dual"])
         phases["fit"].append(metrics["time/fit"])
@@ -490,24 +596,48 @@ def bench_iteration(device: str, repeats: int, compiled: bool) -> None:
     rows = []
     for fused in (False, True) if compiled else (False,):
         task, policy = _setup(2, device, "float64", compile=fused)
-        compile_s, _ = _clock(lambda: rollout(task, policy, 8, generator=torch.Generator(device=device)), device)
+        compile_s, _ = _clock(
+            partial(rollout, task, policy, 8, generator=torch.Generator(device=device)), device
+        )
         phases, m = _iteration_phases(task, policy, 800, max(repeats, 5), device)
-        rows.append(["torch.compile" if fused else "eager (default)"]
-                    + [f"{phases[k]:.4f}" for k in ("rollout", "dual", "fit", "total")]
-                    + [f"{m['dual/kl_error_max']:.0e} / {m['dual/feature_error_max']:.0e}",
-                       f"{compile_s:.1f}" if fused else "–"])
-    _table(["dynamics", "rollout", "dual", "fit", "total", "dual \\|KL−ε\\| / feature error",
-            "compile s (once)"], rows)
+        rows.append(
+            ["torch.compile" if fused else "eager (default)"]
+            + [f"{phases[k]:.4f}" for k in ("rollout", "dual", "fit", "total")]
+            + [
+                f"{m['dual/kl_error_max']:.0e} / {m['dual/feature_error_max']:.0e}",
+                f"{compile_s:.1f}" if fused else "–",
+            ]
+        )
+    _table(
+        [
+            "dynamics",
+            "rollout",
+            "dual",
+            "fit",
+            "total",
+            "dual \\|KL−ε\\| / feature error",
+            "compile s (once)",
+        ],
+        rows,
+    )
 
 
 def bench_train(device: str, compiled: bool) -> None:
-    print("## The default training run: `pireps-train` (100 iterations, 11 evaluations of 1000 "
-          "rollouts, TensorBoard, checkpoints), wall time of the whole process\n")
+    print(
+        "## The default training run: `pireps-train` (100 iterations, 11 evaluations of 1000 "
+        "rollouts, TensorBoard, checkpoints), wall time of the whole process\n"
+    )
     rows = []
     for fused in (False, True) if compiled else (False,):
         with tempfile.TemporaryDirectory() as out:
-            cmd = [sys.executable, "-m", "pireps_torch.cli", f"hydra.run.dir={out}",
-                   "progress=false", f"device={device}"]
+            cmd = [
+                sys.executable,
+                "-m",
+                "pireps_torch.cli",
+                f"hydra.run.dir={out}",
+                "progress=false",
+                f"device={device}",
+            ]
             if fused:
                 cmd.append("task.compile=true")
             start = time.perf_counter()
@@ -516,10 +646,17 @@ def bench_train(device: str, compiled: bool) -> None:
             result = "failed"
             if done.returncode == 0 and (Path(out) / "metrics.json").exists():
                 final = json.loads((Path(out) / "metrics.json").read_text()).get("final", {})
-                result = (f"balance error {final.get('eval/balance_error', float('nan')):.3f} rad, "
-                          f"success {100 * final.get('eval/success_rate', float('nan')):.1f}%")
-        rows.append(["task.compile=true (compile included)" if fused else "eager (default)",
-                     f"{seconds:.1f}", result])
+                result = (
+                    f"balance error {final.get('eval/balance_error', float('nan')):.3f} rad, "
+                    f"success {100 * final.get('eval/success_rate', float('nan')):.1f}%"
+                )
+        rows.append(
+            [
+                "task.compile=true (compile included)" if fused else "eager (default)",
+                f"{seconds:.1f}",
+                result,
+            ]
+        )
     _table(["run", "wall s", "final evaluation"], rows)
 
 
@@ -594,9 +731,11 @@ def _points(specs: list[str]) -> dict[str, dict | None]:
 
 
 def bench_scaling(device: str, samples: list[int]) -> None:
-    print("## Scaling: one iteration against N (double link) and links (N = 800); each point "
-          f"the median of {ARGS.scaling_processes} fresh processes, each timing its second "
-          "iteration, the points taken in turn\n")
+    print(
+        "## Scaling: one iteration against N (double link) and links (N = 800); each point "
+        f"the median of {ARGS.scaling_processes} fresh processes, each timing its second "
+        "iteration, the points taken in turn\n"
+    )
     cases = [(num, 2) for num in samples] + [(800, links) for links in (4, 7)]
     points = _points([_spec(num, links, device) for num, links in cases])
     rows, per_sample = [], []
@@ -611,17 +750,41 @@ def bench_scaling(device: str, samples: list[int]) -> None:
         mem = f"{r['peak_mb']:.0f} ({r['peak_mb'] - r['base_mb']:.0f})"
         if r["cuda_peak_mb"] is not None:
             mem += f", GPU {r['cuda_peak_mb']:.0f}"
-        rows.append([f"{num:,}", str(links), f"{r['total']:.3f}", f"{r['rollout']:.3f}",
-                     f"{r['dual']:.3f}", f"{r['fit']:.4f}", f"{per:.1f} ({best:.1f})", mem])
-    _table(["N", "links", "iteration s", "rollout", "dual", "fit", "µs per sample (best process)",
-            "peak RSS MB (over the process's start)"], rows)
+        rows.append(
+            [
+                f"{num:,}",
+                str(links),
+                f"{r['total']:.3f}",
+                f"{r['rollout']:.3f}",
+                f"{r['dual']:.3f}",
+                f"{r['fit']:.4f}",
+                f"{per:.1f} ({best:.1f})",
+                mem,
+            ]
+        )
+    _table(
+        [
+            "N",
+            "links",
+            "iteration s",
+            "rollout",
+            "dual",
+            "fit",
+            "µs per sample (best process)",
+            "peak RSS MB (over the process's start)",
+        ],
+        rows,
+    )
     growth = [
         f"{a:,} → {b:,}: {pb / pa:.2f}× (best {bb / ba:.2f}×)"
         for (a, pa, ba), (b, pb, bb) in itertools.pairwise(per_sample)
     ]
     if growth:
-        print("Time per sample, from one N to the next (above 1× is superlinear): "
-              + "; ".join(growth) + "\n")
+        print(
+            "Time per sample, from one N to the next (above 1× is superlinear): "
+            + "; ".join(growth)
+            + "\n"
+        )
 
 
 # ----------------------------------------------------------------------------- rigid-body arm
@@ -641,7 +804,9 @@ def _pusher_arm_xml() -> str | None:
     for name in ("object", "goal"):
         spec.delete(spec.body(name))
     flags = mujoco.mjtDisableBit
-    spec.option.disableflags |= int(flags.mjDSBL_CONTACT | flags.mjDSBL_LIMIT | flags.mjDSBL_EULERDAMP)
+    spec.option.disableflags |= int(
+        flags.mjDSBL_CONTACT | flags.mjDSBL_LIMIT | flags.mjDSBL_EULERDAMP
+    )
     spec.option.gravity = [0.0, 0.0, -9.81]
     spec.option.timestep = 0.005
     return spec.to_xml()
@@ -713,7 +878,9 @@ def bench_rbd(device: str, repeats: int, quick: bool, compiled: bool) -> None:
         qd = g.normal(0.0, 2.0, (num, n))
         u = g.uniform(-3.0, 3.0, (num, k))  # beyond the ±2 ctrlrange: the clip is exercised
 
-        mj_forward_loop, mj_step, state, control = _mujoco_arm(model, data, pool, q, qd, u, substeps)
+        mj_forward_loop, mj_step, state, control = _mujoco_arm(
+            model, data, pool, q, qd, u, substeps
+        )
         mj_rollout.rollout(model, pool, state[:8], control[:8])  # warm the thread pool
         mj_reps = 1 if num > 10_000 else repeats
         mj_acc, mj_next = mj_forward_loop(), mj_step()
@@ -738,7 +905,11 @@ def bench_rbd(device: str, repeats: int, quick: bool, compiled: bool) -> None:
                 steady = _median_time(call, repeats, device)
                 label = "ours, torch.compile" if fused else "ours, eager"
                 if not fused:
-                    mj_label = "mj_forward loop (1 thread)" if what == "q̈" else "mujoco.rollout (2 threads)"
+                    mj_label = (
+                        "mj_forward loop (1 thread)"
+                        if what == "q̈"
+                        else "mujoco.rollout (2 threads)"
+                    )
                     rows.append([what, f"{num:,}", mj_label, f"{mj_times[what] * 1e3:.1f}",
                                  _rate(num / mj_times[what]), "1.0×", "–"])  # fmt: skip
                 rows.append([what, f"{num:,}", label, f"{steady * 1e3:.1f}", _rate(num / steady),
@@ -764,8 +935,12 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"unknown sections {sorted(unknown)}; choose from {SECTIONS}")
     compiled = not ARGS.no_compile
-    print(f"pireps_torch benchmark: {_machine()}, device {ARGS.device}"
-          + (", cold inductor cache" if ARGS.cold_compile else "") + "\n", flush=True)
+    print(
+        f"pireps_torch benchmark: {_machine()}, device {ARGS.device}"
+        + (", cold inductor cache" if ARGS.cold_compile else "")
+        + "\n",
+        flush=True,
+    )
     start = time.perf_counter()
     if "rollout" in sections:
         bench_rollouts(ARGS.device, ARGS.repeats, ARGS.quick, compiled)

@@ -30,11 +30,16 @@ def job_row(job: Path) -> dict:
     paper = gamma is None and not pooling
     return {
         "algorithm": "paper-faithful" if paper else f"γ={gamma}, h={pooling or 0}",
-        "seed": config["seed"], "N": config["algorithm"]["num_samples"],
-        "iterations": metrics["iteration"], "noise_std": config["task"].get("noise_std"),
-        "error": final["eval/balance_error"], "success": final["eval/success_rate"],
-        "to90": first_iteration(metrics["history"], 0.9), "to98": first_iteration(metrics["history"], 0.98),
-        "wall_s": metrics.get("wall_time_s", float("nan")), "status": metrics["status"],
+        "seed": config["seed"],
+        "N": config["algorithm"]["num_samples"],
+        "iterations": metrics["iteration"],
+        "noise_std": config["task"].get("noise_std"),
+        "error": final["eval/balance_error"],
+        "success": final["eval/success_rate"],
+        "to90": first_iteration(metrics["history"], 0.9),
+        "to98": first_iteration(metrics["history"], 0.98),
+        "wall_s": metrics.get("wall_time_s", float("nan")),
+        "status": metrics["status"],
     }
 
 
@@ -55,7 +60,9 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         groups[(r["algorithm"], r["noise_std"], r["N"], r["iterations"])].append(r)
     for (name, *_), rs in groups.items():
-        error, success, wall = (sum(r[k] for r in rs) / len(rs) for k in ("error", "success", "wall_s"))
+        error, success, wall = (
+            sum(r[k] for r in rs) / len(rs) for k in ("error", "success", "wall_s")
+        )
         lines.append(
             f"| **{name}, mean of {len(rs)}** | | | | | **{error:.4f}** | **{success:.3f}** "
             f"| | | {wall:.0f} |"

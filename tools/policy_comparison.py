@@ -31,12 +31,18 @@ BALANCE_TARGET, SUCCESS_TARGET = 0.15, 0.80
 
 def run_one(policy: str, seed: int, overrides: list[str], root: Path) -> dict:
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[f"policy={policy}", f"seed={seed}", *overrides])
+        cfg = compose(
+            config_name="config", overrides=[f"policy={policy}", f"seed={seed}", *overrides]
+        )
     parts = build(cfg)
     trainer = Trainer(
-        **parts, output_dir=root / f"{policy}-{seed}", iterations=cfg.iterations,
-        eval_every=cfg.eval_every, eval_samples=cfg.eval_samples,
-        checkpoint_every=cfg.checkpoint_every, seed=cfg.seed,
+        **parts,
+        output_dir=root / f"{policy}-{seed}",
+        iterations=cfg.iterations,
+        eval_every=cfg.eval_every,
+        eval_samples=cfg.eval_samples,
+        checkpoint_every=cfg.checkpoint_every,
+        seed=cfg.seed,
     )
     fit_times: list[float] = []
     evals: list[tuple[int, float, float]] = []
@@ -50,16 +56,23 @@ def run_one(policy: str, seed: int, overrides: list[str], root: Path) -> dict:
     reached = next((i for i, b, s in evals if b <= BALANCE_TARGET and s >= SUCCESS_TARGET), None)
     final = summary["final"]
     return {
-        "policy": policy, "seed": seed, "iterations": cfg.iterations, "first_at_target": reached,
-        "balance_error": final["eval/balance_error"], "success_rate": final["eval/success_rate"],
-        "return": final["eval/return"], "wall_time_s": summary["wall_time_s"],
+        "policy": policy,
+        "seed": seed,
+        "iterations": cfg.iterations,
+        "first_at_target": reached,
+        "balance_error": final["eval/balance_error"],
+        "success_rate": final["eval/success_rate"],
+        "return": final["eval/return"],
+        "wall_time_s": summary["wall_time_s"],
         "fit_s_per_iteration": statistics.mean(fit_times),
     }
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| policy | seed | iterations | first at target | balance error (rad) | success | wall time | fit s/iteration |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| policy | seed | iterations | first at target | balance error (rad) | success | wall time | fit s/iteration |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         lines.append(
             f"| {r['policy']} | {r['seed']} | {r['iterations']} | {r['first_at_target'] or '–'} | "
@@ -67,10 +80,14 @@ def table(rows: list[dict]) -> str:
         )
     for policy in dict.fromkeys(r["policy"] for r in rows):
         group = [r for r in rows if r["policy"] == policy]
+
         def mean(key: str, group: list[dict] = group) -> float:
             return statistics.mean(r[key] for r in group)
 
-        met = sum(r["balance_error"] <= BALANCE_TARGET and r["success_rate"] >= SUCCESS_TARGET for r in group)
+        met = sum(
+            r["balance_error"] <= BALANCE_TARGET and r["success_rate"] >= SUCCESS_TARGET
+            for r in group
+        )
         lines.append(
             f"| **{policy}** | mean of {len(group)} | | {met}/{len(group)} meet the targets | "
             f"{mean('balance_error'):.3f} | {mean('success_rate'):.1%} | {mean('wall_time_s'):.0f} s | "
@@ -84,7 +101,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--policies", nargs="+", default=["linear_gaussian", "mlp", "mixture"])
     parser.add_argument("--out", type=Path, default=None, help="also write the rows as JSON")
-    parser.add_argument("overrides", nargs="*", help="Hydra overrides for every run, e.g. iterations=150")
+    parser.add_argument(
+        "overrides", nargs="*", help="Hydra overrides for every run, e.g. iterations=150"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = []

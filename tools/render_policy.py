@@ -34,7 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--out", type=Path, help="PNG path (default RUN_DIR/swing_up.png)")
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF beside it")
-    parser.add_argument("--no-noise", action="store_true", help="run the mean policy without control noise")
+    parser.add_argument(
+        "--no-noise", action="store_true", help="run the mean policy without control noise"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of x_0 and the noise")
     parser.add_argument("--panels", type=str, help="e.g. '1-25,36-70' (state indices, inclusive)")
     parser.add_argument("--dpi", type=int, default=100)
@@ -51,7 +53,9 @@ def main(argv: list[str] | None = None) -> int:
         panels = [tuple(int(v) for v in part.split("-")) for part in args.panels.split(",")]
     out = args.out or args.run_dir / "swing_up.png"
     generator = torch.Generator().manual_seed(args.seed)
-    fig = swing_up_figure(task, policy, panels=panels, noise=not args.no_noise, generator=generator, dpi=args.dpi)
+    fig = swing_up_figure(
+        task, policy, panels=panels, noise=not args.no_noise, generator=generator, dpi=args.dpi
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
     print(f"wrote {out}")
@@ -59,9 +63,18 @@ def main(argv: list[str] | None = None) -> int:
         from PIL import Image
 
         generator = torch.Generator().manual_seed(args.seed)  # the same rollout as the picture
-        frames = [Image.fromarray(f) for f in swing_up_frames(task, policy, noise=not args.no_noise, generator=generator)]
+        frames = [
+            Image.fromarray(f)
+            for f in swing_up_frames(task, policy, noise=not args.no_noise, generator=generator)
+        ]
         gif = out.with_suffix(".gif")
-        frames[0].save(gif, save_all=True, append_images=frames[1:], duration=int(1000 * task.dynamics.dt), loop=0)
+        frames[0].save(
+            gif,
+            save_all=True,
+            append_images=frames[1:],
+            duration=int(1000 * task.dynamics.dt),
+            loop=0,
+        )
         print(f"wrote {gif}")
     return 0
 
