@@ -69,9 +69,23 @@ KEYS = {
     "algorithm.kl_bound": "ε=",
     "policy.init_std": "Σ₀ std=",
     "task.noise_std": "σ_w=",
+    "algorithm/model": "model=",
+    "algorithm.pireps.num_samples": "virtual N=",
+    "algorithm.pireps.kl_bound": "ε=",
+    "algorithm.model.time_bandwidth": "kernel ±",
+    "algorithm.model.forgetting": "γ=",
+    "algorithm.model.noise_scale": "model noise=",
+    "algorithm.model.members": "members=",
+    "algorithm.model.angle_dims": "angle dims=",
+    "algorithm.updates_per_fit": "updates per fit=",
+    # the model-based keys of sweeps run before they moved under algorithm.model/pireps
     "algorithm.time_bandwidth": "kernel ±",
     "algorithm.forgetting": "γ=",
     "algorithm.virtual_updates": "updates per fit=",
+    "algorithm.virtual_samples": "virtual N=",
+    "algorithm.model_noise_scale": "model noise=",
+    "algorithm.ensemble_members": "members=",
+    "algorithm.angle_dims": "angle dims=",
 }
 TITLES = {
     "eval/return": "return (mean policy)",

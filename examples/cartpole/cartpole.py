@@ -9,7 +9,9 @@ file shows the two protocols a task needs (docs/custom_tasks.md):
   inside F (docs/algorithm.md §1), so the likelihood ratios of the rollouts stay exact.
 - `CartPoleTask` follows `pireps_torch.tasks.Task`: dynamics, horizon, λ, Σ_ε, the x_0
   distribution, the reward, and its own evaluation figures (`upright_error`,
-  `success_rate`, `cart_offset`).
+  `success_rate`, `cart_offset`). It inherits `pireps_torch.tasks.TaskDefaults` for the
+  rest: ``saturate`` (the dynamics' force limit), ``state_dim``/``action_dim`` (the
+  dynamics'), ``clip_command = False`` and its own description for checkpoints.
 
 State x = (p, θ, ṗ, θ̇): cart position (m), pole angle (rad, 0 upright, π hanging down,
 positive clockwise seen from the front, so the pole's tip is at (p + l sin θ, l cos θ)),
@@ -24,7 +26,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics.base import clip_torque
-from pireps_torch.tasks import control_noise_cov, resolve_dtype
+from pireps_torch.tasks import TaskDefaults, control_noise_cov, resolve_dtype
 from pireps_torch.validation import check_non_negative, check_positive, check_positive_int
 
 if TYPE_CHECKING:
@@ -78,8 +80,8 @@ class CartPoleDynamics:
         self.cart_friction, self.pole_friction, self.gravity = cart_friction, pole_friction, gravity
         self.dt, self.substeps = float(dt), int(substeps)
         kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
-        # The actuator limit, (m,) = (1,); `step` clips ũ to it. Named as the library's
-        # systems name it, so model-based PI-REPS saturates its learned models the same way.
+        # The actuator limit, (m,) = (1,); `step` clips ũ to it (the Dynamics protocol's
+        # torque_limit; None would mean no saturation). TaskDefaults.saturate reads it.
         self.torque_limit = torch.tensor([float(force_limit)], **kw)
 
     def step(
@@ -113,7 +115,7 @@ class CartPoleDynamics:
         return torch.stack((p, theta, p_dot, theta_dot), dim=-1)
 
 
-class CartPoleTask:
+class CartPoleTask(TaskDefaults):
     """Swing the pole up from hanging down and hold it upright near the rail's centre.
 
     Reward on the last ``reward_steps`` states: −(w_p p² + w_θ θ² + w_v θ̇²), zero before.
@@ -209,28 +211,12 @@ class CartPoleTask:
         self.horizon, self.temperature = int(horizon), float(temperature)
         self.noise_cov = control_noise_cov(noise_std, dt, 1, **kw)  # Σ_ε, (1, 1)
         # The force limit lives in the dynamics (saturation of ũ inside F), so the rollout
-        # adds the noise to the command and does not clip it.
-        self.clip_command, self.torque_limit = False, None
+        # adds the noise to the command and does not clip it: TaskDefaults' clip_command is
+        # False, and its saturate clips a command to the dynamics' torque_limit.
         self.weights = torch.tensor([position_weight, angle_weight, 0.0, velocity_weight], **kw)
         self.reward_steps, self.initial_spread = int(reward_steps), float(initial_spread)
         self.success_threshold, self.rail_limit = float(success_threshold), float(rail_limit)
         self._kw = kw
-
-    @property
-    def state_dim(self) -> int:
-        return 4
-
-    def saturate(self, u: torch.Tensor) -> torch.Tensor:
-        """A command as the cart's motor applies it, clipped to ±force_limit, (..., 1) → (..., 1).
-
-        Policies return the unsaturated command; on hardware of your own apply
-        ``task.saturate(policy.act(t, x))``, as the simulation does inside `step`.
-        """
-        return clip_torque(u, self.dynamics.torque_limit)
-
-    @property
-    def action_dim(self) -> int:
-        return 1
 
     def initial_state(
         self, num_samples: int, generator: torch.Generator | None = None
