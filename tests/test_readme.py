@@ -1,5 +1,6 @@
 """The README's Python examples run as written, at toy size: the one-call API ("In Python")
-and the loop of your own ("Using the library without Hydra")."""
+and the loop of your own ("Using the library without Hydra"); and the complete task of
+docs/custom_tasks.md (a point mass on `TaskDefaults`)."""
 
 from __future__ import annotations
 
@@ -10,12 +11,13 @@ import pytest
 
 from pireps_torch.training.callbacks import SwingUpPictureCallback
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
 
 
-def _python_block(section: str) -> str:
-    """The first ```python block after the heading ``section``."""
-    text = README.read_text(encoding="utf-8")
+def _python_block(section: str, page: Path = README) -> str:
+    """The first ```python block after the heading ``section`` of ``page``."""
+    text = page.read_text(encoding="utf-8")
     start = text.index(f"\n## {section}\n")
     match = re.compile(r"```python\n(.*?)```", re.S).search(text, start)
     assert match is not None, f"README section {section!r} has no python block"
@@ -76,6 +78,20 @@ def test_the_library_without_hydra_example_runs(tmp_path):
     namespace: dict = {}
     exec(compile(code, "README.md: Using the library without Hydra", "exec"), namespace)
     assert namespace["x"].shape == (1, 4) and bool(namespace["x"].isfinite().all())
+
+
+def test_the_custom_task_guide_s_point_mass_trains_and_saturates(tmp_path, monkeypatch):
+    code = _shrink(
+        _python_block("The two protocols", ROOT / "docs" / "custom_tasks.md"),
+        {"num_samples=200": "num_samples=30", "iterations=20,": "iterations=2, eval_samples=10,"},
+    )
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(code, "docs/custom_tasks.md: PointMassTask", "exec"), namespace)
+    task, summary = namespace["task"], namespace["summary"]
+    assert summary["status"] == "completed" and "eval/final_distance" in summary["final"]
+    assert (task.state_dim, task.action_dim, task.clip_command) == (2, 1, False)
+    assert namespace["pt"].describe(task)["kwargs"] == {"noise_std": 0.5, "limit": 5.0}
 
 
 if __name__ == "__main__":
