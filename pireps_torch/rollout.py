@@ -9,6 +9,63 @@ import torch
 from pireps_torch.gaussian import log_density, standard_normal
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
+from pireps_torch.validation import check_count, check_generator
+
+
+def check_rollout_parts(task: object, policy: object, num_samples: object, generator: object) -> int:
+    """The arguments of `rollout`/`evaluate` fit together: a task and a policy (in that
+    order), N an integer >= 1, a generator on the task's device, a policy of the task's
+    horizon, dimensions, dtype and device. Once per call, attributes only. Returns N.
+
+    Raises:
+        TypeError, ValueError: naming the argument and what fits.
+    """
+    for name, part, members in (
+        ("task", task, ("dynamics", "horizon", "noise_cov", "initial_state", "reward")),
+        ("policy", policy, ("horizon", "state_dim", "action_dim", "mean", "sample", "log_prob")),
+    ):
+        absent = [m for m in members if not hasattr(part, m)]
+        if absent:
+            raise TypeError(
+                f"{name} must be a {name.capitalize()} (rollout(task, policy, num_samples)); "
+                f"{type(part).__name__} has no {', '.join(absent)}"
+            )
+    num_samples = check_count("num_samples", num_samples)
+    noise_cov = task.noise_cov
+    check_generator(generator, noise_cov.device)
+    for name, want in (
+        ("horizon", task.horizon),
+        ("state_dim", task.state_dim),
+        ("action_dim", task.action_dim),
+    ):
+        have = getattr(policy, name)
+        if have != want:
+            raise ValueError(
+                f"policy.{name}={have!r} does not fit the task, whose {name} is {want}; build the "
+                f"policy for the task, e.g. {type(policy).__name__}.for_task(task)"
+            )
+    kind = _tensor_kind(policy)
+    if kind is not None and kind != (noise_cov.dtype, noise_cov.device):
+        raise ValueError(
+            f"the policy is {kind[0]} on {kind[1]} but the task is {noise_cov.dtype} on "
+            f"{noise_cov.device}; build both with the same dtype and device (for_task(task) "
+            f"takes the task's), or move the policy with policy.to({noise_cov.dtype}) / "
+            f".to({str(noise_cov.device)!r})"
+        )
+    return num_samples
+
+
+def _tensor_kind(policy: object) -> tuple[torch.dtype, torch.device] | None:
+    """dtype and device of a policy's first floating tensor (an nn.Module's parameters and
+    buffers; a ``cov``), or None for a policy that holds none."""
+    cov = getattr(policy, "cov", None)
+    if torch.is_tensor(cov) and cov.is_floating_point():
+        return cov.dtype, cov.device
+    if isinstance(policy, torch.nn.Module):
+        for tensor in (*policy.parameters(), *policy.buffers()):
+            if tensor.is_floating_point():
+                return tensor.dtype, tensor.device
+    return None
 
 
 class RolloutDiverged(FloatingPointError):
@@ -76,10 +133,22 @@ def rollout(
 
     Raises:
         RolloutDiverged: if a state becomes NaN or Inf (names the first such step).
+        TypeError, ValueError: arguments that do not fit (`check_rollout_parts`): N not an
+            integer >= 1, a policy of another horizon, dimension, dtype or device than the
+            task, a generator on another device.
     """
+    num_samples = check_rollout_parts(task, policy, num_samples, generator)
+    for name, flag in (("deterministic", deterministic), ("control_noise", control_noise)):
+        if not isinstance(flag, bool):
+            raise TypeError(f"{name} must be True or False, got {flag!r}")
     dynamics, horizon = task.dynamics, task.horizon
     noise_tril = torch.linalg.cholesky(task.noise_cov)
     x = task.initial_state(num_samples, generator)
+    if x.shape != (num_samples, task.state_dim):
+        raise ValueError(
+            f"task.initial_state({num_samples}) must return shape (N, n) = "
+            f"{(num_samples, task.state_dim)}, got {tuple(x.shape)}"
+        )
     states = x.new_empty((horizon + 1, *x.shape))
     commands = x.new_empty((horizon, num_samples, task.action_dim))
     controls = torch.empty_like(commands)
@@ -102,6 +171,11 @@ def rollout(
         if task.clip_command:  # the toolbox: saturate the command, then add the noise
             applied = task.saturate(u) + noise[t]
         x = dynamics.step(t, x, applied, generator)
+        if t == 0 and x.shape != states.shape[1:]:  # a system of one's own: once, not per step
+            raise ValueError(
+                f"task.dynamics.step must return states of shape (N, n) = {tuple(states.shape[1:])}, "
+                f"got {tuple(x.shape)}"
+            )
         states[t + 1] = x
     # One reduction finds out whether anything diverged (a NaN or Inf anywhere makes the
     # sum non-finite); only then is the first bad step located.

@@ -81,12 +81,110 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
 def resolve_dtype(dtype: torch.dtype | str) -> torch.dtype:
-    """``torch.float64`` from ``"float64"`` (configs spell dtypes as strings)."""
-    if isinstance(dtype, torch.dtype):
+    """``torch.float64`` from ``"float64"`` (configs spell dtypes as strings); float32 and
+    float64 only (the Cholesky factors and the dual need them)."""
+    if isinstance(dtype, torch.dtype) and dtype in _DTYPES.values():
         return dtype
-    if dtype not in _DTYPES:
-        raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
-    return _DTYPES[dtype]
+    if isinstance(dtype, str) and dtype in _DTYPES:
+        return _DTYPES[dtype]
+    raise ConfigError(
+        f"dtype must be one of {sorted(_DTYPES)} (or torch.float32/torch.float64), got {dtype!r}"
+    )
+
+
+# ---------------------------------------------------------------- arguments of library calls
+# Checked once per call, on attributes only (shape, dtype, device): no per-sample work.
+
+
+def check_count(name: str, value: object) -> int:
+    """``value`` as a sample count: an integer >= 1 (a bool or a float is refused).
+
+    Raises:
+        TypeError: not an integer. ValueError: < 1.
+    """
+    if isinstance(value, bool) or not isinstance(value, int):
+        if torch.is_tensor(value) or not hasattr(value, "__index__") or isinstance(value, bool):
+            raise TypeError(f"{name} must be an integer >= 1, got {value!r} ({type(value).__name__})")
+        value = value.__index__()  # numpy integers
+    if value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
+def check_step(t: object, horizon: int) -> int:
+    """``t`` as a control step: an integer in 0 … horizon−1 (a negative index would silently
+    read the steps from the end; a float or a bool is refused; a 0-d integer tensor is taken).
+
+    Raises:
+        TypeError: not an integer. IndexError: out of range.
+    """
+    if type(t) is not int:
+        if isinstance(t, bool) or not hasattr(t, "__index__") or (
+            torch.is_tensor(t) and (t.ndim != 0 or t.is_floating_point())
+        ):
+            raise TypeError(
+                f"t must be an integer step in 0 … {horizon - 1}, got {t!r} ({type(t).__name__})"
+            )
+        t = t.__index__()
+    if not 0 <= t < horizon:
+        raise IndexError(f"t must be a step in 0 … {horizon - 1} (the policy's horizon is {horizon}), got {t}")
+    return t
+
+
+def check_tensor(
+    name: str,
+    value: object,
+    *,
+    last: int | None,
+    dtype: torch.dtype,
+    device: torch.device,
+    min_ndim: int = 1,
+    owner: str = "the policy",
+) -> torch.Tensor:
+    """``value`` is a tensor of ``dtype`` on ``device`` with at least ``min_ndim``
+    dimensions and last dimension ``last`` (None: any); attribute compares only.
+
+    Raises:
+        TypeError: not a tensor, or of another dtype. ValueError: another shape or device.
+    """
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+    if value.dtype != dtype:
+        raise TypeError(
+            f"{name} is {value.dtype} but {owner} is {dtype}; convert it with {name}.to({dtype}) "
+            f"(or build {owner} with dtype={str(dtype).removeprefix('torch.')!r})"
+        )
+    if value.device != device:
+        raise ValueError(
+            f"{name} is on {value.device} but {owner} is on {device}; move it with {name}.to({str(device)!r})"
+        )
+    if value.ndim < min_ndim or (last is not None and value.shape[-1] != last):
+        want = "(" + ", ".join(["…"] * max(min_ndim - 1, 1) + [str(last) if last is not None else "…"]) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(value.shape)}")
+    return value
+
+
+def check_finite(name: str, value: torch.Tensor) -> None:
+    """No NaN or Inf in ``value`` (one reduction), else a ValueError naming how many."""
+    if not bool(torch.isfinite(value).all()):
+        bad = int((~torch.isfinite(value)).sum())
+        raise ValueError(f"{name} holds {bad} NaN/Inf value(s) of {value.numel()}; it must be finite")
+
+
+def check_generator(generator: object, device: torch.device) -> None:
+    """``generator`` is None or a torch.Generator on ``device``."""
+    if generator is None:
+        return
+    if not isinstance(generator, torch.Generator):
+        raise TypeError(
+            f"generator must be a torch.Generator or None, got {generator!r}; seed one with "
+            "torch.Generator().manual_seed(seed)"
+        )
+    if generator.device.type != device.type:
+        raise ValueError(
+            f"generator is on {generator.device} but the task is on {device}; use "
+            f"torch.Generator({str(device)!r}).manual_seed(seed)"
+        )
 
 
 def protocol_members(protocol: type) -> list[str]:

@@ -17,7 +17,15 @@ from torch import nn
 
 from pireps_torch.describe import SelfDescribing, plain
 from pireps_torch.gaussian import project_psd, standard_normal
-from pireps_torch.validation import check_positive, check_positive_int, resolve_dtype
+from pireps_torch.validation import (
+    check_device,
+    check_finite,
+    check_positive,
+    check_positive_int,
+    check_step,
+    check_tensor,
+    resolve_dtype,
+)
 
 if TYPE_CHECKING:
     from pireps_torch.tasks.base import Task
@@ -67,7 +75,7 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         check_positive("min_std", min_std)
         self.horizon, self.state_dim, self.action_dim = horizon, state_dim, action_dim
         self.min_std = float(min_std)
-        self._kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        self._kw = {"dtype": resolve_dtype(dtype), "device": check_device("device", device)}
         shape = (horizon,) if cov_shape is None else tuple(cov_shape)
         eye = torch.eye(action_dim, **self._kw)
         self.register_buffer("cov", (init_std**2 * eye).expand(*shape, -1, -1).clone())
@@ -84,6 +92,18 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         Example:
             >>> policy = LinearGaussianPolicy.for_task(SwingUpTask(), init_std=2.0)
         """
+        for name in ("horizon", "state_dim", "action_dim", "noise_cov"):
+            if not hasattr(task, name):
+                raise TypeError(
+                    f"for_task(task) needs a task (horizon, state_dim, action_dim, noise_cov); "
+                    f"{type(task).__name__} has no {name}"
+                )
+        for name in ("horizon", "state_dim", "action_dim"):
+            if name in kwargs and kwargs[name] != getattr(task, name):
+                raise ValueError(
+                    f"{name}={kwargs[name]!r} does not fit the task, whose {name} is "
+                    f"{getattr(task, name)}; for_task takes it from the task (leave {name} out)"
+                )
         arguments = {
             "horizon": task.horizon,
             "state_dim": task.state_dim,
@@ -105,6 +125,97 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         """The deterministic command μ_t(x), (..., m) for x (..., n)."""
         raise NotImplementedError
 
+    # ------------------------------------------------------------ argument checks
+    # `mean` runs at every step of a rollout: its check is a few attribute compares; the
+    # messages are built only when one fails.
+    def _check_step_input(self, t: object, x: object) -> int:
+        """``t`` an integer step in 0 … T−1 and ``x`` (..., n) on the policy's dtype and
+        device; returns t as an int. TypeError/IndexError/ValueError naming the argument."""
+        if type(t) is not int or not 0 <= t < self.horizon:
+            t = check_step(t, self.horizon)
+        cov = self.cov
+        if (
+            type(x) is not torch.Tensor
+            or x.dtype != cov.dtype
+            or x.device != cov.device
+            or x.ndim == 0
+            or x.shape[-1] != self.state_dim
+        ):
+            check_tensor("x", x, last=self.state_dim, dtype=cov.dtype, device=cov.device)
+        return t
+
+    def _check_all_steps(self, x: object, u_total: object = None, noise_cov: object = None) -> None:
+        """x (T, ..., n), ũ (T, ..., m) of the same leading shape, Σ_ε (m, m), all on the
+        policy's dtype and device (`log_prob`, `means`)."""
+        kw = {"dtype": self.cov.dtype, "device": self.cov.device}
+        check_tensor("x", x, last=self.state_dim, min_ndim=2, **kw)
+        if x.shape[0] != self.horizon:
+            raise ValueError(
+                f"x must have shape (T={self.horizon}, …, n={self.state_dim}) (one entry per step "
+                f"of the policy's horizon), got {tuple(x.shape)}"
+            )
+        if u_total is not None:
+            check_tensor("u_total", u_total, last=self.action_dim, **kw)
+            if u_total.shape[:-1] != x.shape[:-1]:
+                raise ValueError(
+                    f"u_total must have shape {(*x.shape[:-1], self.action_dim)} (that of x with "
+                    f"m={self.action_dim} last), got {tuple(u_total.shape)}"
+                )
+        if noise_cov is not None:
+            check_tensor("noise_cov", noise_cov, last=None, **kw)
+            if noise_cov.shape != (self.action_dim, self.action_dim):
+                raise ValueError(
+                    f"noise_cov must have shape (m, m) = {(self.action_dim, self.action_dim)}, "
+                    f"got {tuple(noise_cov.shape)}"
+                )
+
+    def _check_fit_input(
+        self, x: object, u_total: object, weights: object, noise_cov: object
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The data of `fit`: x (T, N, n), ũ (T, N, m), weights (T, N) ≥ 0 whose rows sum to
+        1, Σ_ε (m, m), finite, floating, on the policy's device. Returns x, ũ, weights in
+        the policy's dtype (data of another floating dtype is converted)."""
+        dtype, device = self.cov.dtype, self.cov.device
+        shapes = f"(T={self.horizon}, N, n={self.state_dim}), (T, N, m={self.action_dim}), (T, N)"
+        parts = (("x", x), ("u_total", u_total), ("weights", weights), ("noise_cov", noise_cov))
+        for name, value in parts:
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
+            if not value.is_floating_point():
+                raise TypeError(f"{name} must be a floating-point tensor, got {value.dtype}")
+            if value.device != device:
+                raise ValueError(
+                    f"{name} is on {value.device} but the policy is on {device}; move it with "
+                    f"{name}.to({str(device)!r})"
+                )
+        if (
+            x.ndim != 3 or x.shape[0] != self.horizon or x.shape[-1] != self.state_dim
+            or u_total.shape != (*x.shape[:2], self.action_dim) or weights.shape != x.shape[:2]
+        ):
+            raise ValueError(
+                f"fit expects x, u_total, weights of shapes {shapes}, got {tuple(x.shape)}, "
+                f"{tuple(u_total.shape)}, {tuple(weights.shape)}"
+            )
+        if noise_cov.shape != (self.action_dim, self.action_dim):
+            raise ValueError(
+                f"noise_cov must have shape (m, m) = {(self.action_dim, self.action_dim)}, "
+                f"got {tuple(noise_cov.shape)}"
+            )
+        for name, value in parts:
+            check_finite(name, value)
+        if bool((weights < 0).any()):
+            raise ValueError(f"weights must be >= 0, got a minimum of {float(weights.min()):.3g}")
+        sums = weights.sum(-1, dtype=torch.float64)
+        tolerance = 1e-3 if weights.dtype != torch.float64 else 1e-6
+        worst = float((sums - 1).abs().max())
+        if worst > tolerance:
+            raise ValueError(
+                f"every row of weights (one per step) must sum to 1, got sums in "
+                f"[{float(sums.min()):.6g}, {float(sums.max()):.6g}]; normalise them with "
+                "weights / weights.sum(-1, keepdim=True)"
+            )
+        return x.to(dtype), u_total.to(dtype), weights.to(dtype)
+
     def act(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The learned controller without exploration: the command `mean`, (..., m).
 
@@ -118,6 +229,7 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         """u ~ N(μ_t(x), Σ_t), shape (..., m); all randomness from ``generator``."""
+        t = self._check_step_input(t, x)
         xi = standard_normal(
             (*x.shape[:-1], self.action_dim), generator=generator, dtype=x.dtype, device=x.device
         )

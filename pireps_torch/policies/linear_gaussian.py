@@ -6,6 +6,7 @@ import torch
 
 from pireps_torch.gaussian import log_density, weighted_least_squares, weighted_scatter
 from pireps_torch.policies.gaussian import GaussianPolicy
+from pireps_torch.validation import check_non_negative
 
 
 class LinearGaussianPolicy(GaussianPolicy):
@@ -45,18 +46,19 @@ class LinearGaussianPolicy(GaussianPolicy):
             horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
             min_std=min_std, dtype=dtype, device=device,
         )
-        if ridge < 0:
-            raise ValueError(f"ridge must be >= 0, got {ridge}")
+        check_non_negative("ridge", ridge)
         self.ridge, self.feedback = float(ridge), bool(feedback)
         self.register_buffer("offset", torch.zeros(horizon, action_dim, **self._kw))
         self.register_buffer("gain", torch.zeros(horizon, action_dim, state_dim, **self._kw))
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """k_t + K_t x, shape (..., m) for x of shape (..., n)."""
+        t = self._check_step_input(t, x)
         return self.offset[t] + x @ self.gain[t].T
 
     def means(self, x: torch.Tensor) -> torch.Tensor:
         """μ_t(x_t) for all steps, x (T, ..., n) → (T, ..., m)."""
+        self._check_all_steps(x)
         shape = x.shape
         flat = x.reshape(shape[0], -1, shape[-1])
         mu = self.offset[:, None, :] + flat @ self.gain.transpose(-1, -2)
@@ -66,6 +68,7 @@ class LinearGaussianPolicy(GaussianPolicy):
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
     ) -> torch.Tensor:
         """log N(ũ_t; k_t + K_t x_t, Σ_t + Σ_ε), x (T, ..., n), ũ (T, ..., m) → (T, ...)."""
+        self._check_all_steps(x, u_total, noise_cov)
         scale_tril = torch.linalg.cholesky(self.cov + noise_cov)
         shape = x.shape
         flat_x, flat_u = x.reshape(shape[0], -1, shape[-1]), u_total.reshape(shape[0], -1, self.action_dim)
@@ -86,12 +89,8 @@ class LinearGaussianPolicy(GaussianPolicy):
         Args:
             x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).
         """
-        if x.shape[0] != self.horizon or u_total.shape[:2] != x.shape[:2]:
-            raise ValueError(
-                f"fit expects x (T={self.horizon}, N, n) and u_total (T, N, m) with the same N, "
-                f"got {tuple(x.shape)} and {tuple(u_total.shape)}"
-            )
-        w = weights.to(self.cov.dtype)
+        x, u_total, w = self._check_fit_input(x, u_total, weights, noise_cov)
+        noise_cov = noise_cov.to(self.cov.dtype)
         if self.feedback:
             coef, total_cov = weighted_least_squares(x, u_total, w, self.ridge)
             self.offset.copy_(coef[..., 0])

@@ -130,12 +130,14 @@ class MixturePolicy(GaussianPolicy):
 
     def gates(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """g_tk(x), shape (..., K) for x of shape (..., n)."""
+        t = self._check_step_input(t, x)
         flat = x.reshape(1, -1, self.state_dim)
         log_g = self._log_gates(flat, slice(t, t + 1))[0]  # (K, M)
         return log_g.exp().T.reshape((*x.shape[:-1], self.num_components))
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The deterministic command (see ``deterministic_action``), (..., m)."""
+        t = self._check_step_input(t, x)
         flat = x.reshape(1, -1, self.state_dim)
         steps = slice(t, t + 1)
         experts = self._expert_means(flat, steps)[0]  # (K, M, m)
@@ -151,6 +153,7 @@ class MixturePolicy(GaussianPolicy):
         self, t: int, x: torch.Tensor, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         """k ~ g_t(x), then u ~ N(b_tk + A_tk x, Σ_tk); shape (..., m)."""
+        t = self._check_step_input(t, x)
         flat = x.reshape(1, -1, self.state_dim)
         steps = slice(t, t + 1)
         experts = self._expert_means(flat, steps)[0]  # (K, M, m)
@@ -166,6 +169,7 @@ class MixturePolicy(GaussianPolicy):
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
     ) -> torch.Tensor:
         """log Σ_k g_tk(x_t) N(ũ_t; b_tk + A_tk x_t, Σ_tk + Σ_ε), (T, ..., n), (T, ..., m) → (T, ...)."""
+        self._check_all_steps(x, u_total, noise_cov)
         T = x.shape[0]
         flat_x = x.reshape(T, -1, self.state_dim)
         flat_u = u_total.reshape(T, -1, self.action_dim)
@@ -204,14 +208,8 @@ class MixturePolicy(GaussianPolicy):
             mean over t), ``min_component_weight`` (smallest π_tk), ``reseeded`` (components
             re-seeded by a split).
         """
-        T, N = x.shape[:2]
-        if self.horizon != T or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
-            raise ValueError(
-                f"fit expects x (T={self.horizon}, N, n), u_total (T, N, m), weights (T, N), got "
-                f"{tuple(x.shape)}, {tuple(u_total.shape)}, {tuple(weights.shape)}"
-            )
-        dtype = self.cov.dtype
-        x, u_total, w = x.to(dtype), u_total.to(dtype), weights.to(dtype)
+        x, u_total, w = self._check_fit_input(x, u_total, weights, noise_cov)
+        noise_cov = noise_cov.to(self.cov.dtype)
         reseeded = 0
         if self.warm_start and int(self.fit_count) > 0:
             reseeded = self._split_dead_components(noise_cov)

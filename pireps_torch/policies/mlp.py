@@ -152,11 +152,13 @@ class MLPPolicy(GaussianPolicy):
 
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """μ_θ(x, t), shape (..., m) for x of shape (..., n)."""
+        t = self._check_step_input(t, x)
         with torch.no_grad():
             return self._forward(torch.tensor(t, device=x.device), x)
 
     def means(self, x: torch.Tensor) -> torch.Tensor:
         """μ_θ(x_t, t) for all steps in one pass, x (T, ..., n) → (T, ..., m)."""
+        self._check_all_steps(x)
         t = torch.arange(x.shape[0], device=x.device).reshape((-1,) + (1,) * (x.ndim - 2))
         return self._forward(t, x)
 
@@ -164,6 +166,7 @@ class MLPPolicy(GaussianPolicy):
         self, x: torch.Tensor, u_total: torch.Tensor, noise_cov: torch.Tensor
     ) -> torch.Tensor:
         """log N(ũ_t; μ_θ(x_t, t), Σ_t + Σ_ε), x (T, ..., n), ũ (T, ..., m) → (T, ...)."""
+        self._check_all_steps(x, u_total, noise_cov)
         with torch.no_grad():
             return log_density(u_total - self.means(x), torch.linalg.cholesky(self.cov + noise_cov))
 
@@ -224,14 +227,9 @@ class MLPPolicy(GaussianPolicy):
             ``exploration_std`` (mean over t and m), ``fit_loss`` (weighted NLL term per step
             after the fit), ``fit_epochs`` (epochs run).
         """
+        x, u_total, w = self._check_fit_input(x, u_total, weights, noise_cov)
+        noise_cov = noise_cov.to(self.cov.dtype)
         T, N = x.shape[:2]
-        if self.horizon != T or u_total.shape[:2] != (T, N) or weights.shape != (T, N):
-            raise ValueError(
-                f"fit expects x (T={self.horizon}, N, n), u_total (T, N, m), weights (T, N), got "
-                f"{tuple(x.shape)}, {tuple(u_total.shape)}, {tuple(weights.shape)}"
-            )
-        dtype = self.cov.dtype
-        x, u_total, w = x.to(dtype), u_total.to(dtype), weights.to(dtype)
         generator = fit_generator(self.seed, int(self.fit_count), x.device)
         self._restandardise(x, u_total, w)
         with torch.no_grad():  # L_t⁻¹ of the current total covariance, one per pair

@@ -9,7 +9,12 @@ import torch
 from pireps_torch.describe import SelfDescribing
 from pireps_torch.dynamics import Dynamics
 from pireps_torch.dynamics.base import clip_torque
-from pireps_torch.validation import resolve_dtype  # noqa: F401 (re-exported: the tasks import it from here)
+from pireps_torch.validation import (
+    check_count,
+    check_generator,
+    check_tensor,
+    resolve_dtype,  # noqa: F401 (re-exported: the tasks import it from here)
+)
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
@@ -89,6 +94,27 @@ def saturate_command(task: Task, u: torch.Tensor) -> torch.Tensor:
     """
     limit = task.torque_limit if task.clip_command else task.dynamics.torque_limit
     return clip_torque(u, limit)
+
+
+def check_initial_state_call(task: Task, num_samples: object, generator: object) -> int:
+    """The arguments of ``task.initial_state``: N an integer >= 1, a generator on the task's
+    device (or None); returns N."""
+    num_samples = check_count("num_samples", num_samples)
+    check_generator(generator, task.noise_cov.device)
+    return num_samples
+
+
+def check_states(task: Task, states: object, name: str = "states") -> torch.Tensor:
+    """``states`` of ``task``: (T+1, N, n) on the task's dtype and device (the rewards are
+    per step, so a batch of another length or rank would be rewarded at the wrong steps)."""
+    kw = task.noise_cov
+    check_tensor(name, states, last=task.state_dim, dtype=kw.dtype, device=kw.device, min_ndim=3, owner="the task")
+    if states.ndim != 3 or states.shape[0] != task.horizon + 1:
+        raise ValueError(
+            f"{name} must have shape (T+1={task.horizon + 1}, N, n={task.state_dim}) (x_0 … x_T of "
+            f"N rollouts), got {tuple(states.shape)}"
+        )
+    return states
 
 
 class TaskDefaults(SelfDescribing):

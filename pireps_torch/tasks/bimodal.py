@@ -17,8 +17,15 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import LinearGaussianDynamics
-from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
+from pireps_torch.tasks.base import (
+    TaskDefaults,
+    check_initial_state_call,
+    check_states,
+    control_noise_cov,
+    resolve_dtype,
+)
 from pireps_torch.validation import (
+    check_device,
     check_int_at_least,
     check_non_negative,
     check_positive,
@@ -85,7 +92,7 @@ class ObstacleTask(TaskDefaults):
         check_int_at_least("goal_steps", goal_steps, 1)
         if goal_steps > horizon + 1:
             raise ValueError(f"goal_steps must be <= horizon + 1 = {horizon + 1}, got {goal_steps}")
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        kw = {"dtype": resolve_dtype(dtype), "device": check_device("device", device)}
         eye, zero = torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)
         A = torch.cat([torch.cat([eye, dt * eye], 1), torch.cat([zero, eye], 1)], 0)
         B = torch.cat([0.5 * dt * dt * eye, dt * eye], 0)
@@ -111,6 +118,7 @@ class ObstacleTask(TaskDefaults):
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """At rest at the origin with a small uniform spread, shape (N, 4)."""
+        num_samples = check_initial_state_call(self, num_samples, generator)
         u = torch.rand(num_samples, 4, generator=generator, **self._kw) * 2 - 1
         return u * self.initial_spread
 
@@ -119,6 +127,7 @@ class ObstacleTask(TaskDefaults):
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:
         """Obstacle penalty on x_1 … x_T, goal terms on the last ``goal_steps``; (T+1, N, 4) → (T+1, N)."""
+        check_states(self, states)
         depth = (1.0 - self._obstacle_distance_sq(states) / self.obstacle_radius**2).clamp_min(0.0)
         cost = self.obstacle_weight * depth
         cost[0] = 0.0
@@ -136,6 +145,7 @@ class ObstacleTask(TaskDefaults):
 
     def metrics(self, trajectories: Trajectories) -> dict[str, float]:
         """Success, collision rate, the share passing left / right, final distance to the goal."""
+        check_states(self, getattr(trajectories, "states", None), "trajectories.states")
         states = trajectories.states
         collided = (self._obstacle_distance_sq(states) < self.obstacle_radius**2).any(dim=0)
         final = ((states[-1, :, :2] - self.goal) ** 2).sum(-1).sqrt()

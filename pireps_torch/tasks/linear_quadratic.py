@@ -9,8 +9,20 @@ import torch
 
 from pireps_torch.dynamics import LinearGaussianDynamics
 from pireps_torch.gaussian import standard_normal
-from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
-from pireps_torch.validation import check_non_negative, check_positive, check_positive_int
+from pireps_torch.tasks.base import (
+    TaskDefaults,
+    check_initial_state_call,
+    check_states,
+    control_noise_cov,
+    resolve_dtype,
+)
+from pireps_torch.validation import (
+    ConfigError,
+    check_device,
+    check_non_negative,
+    check_positive,
+    check_positive_int,
+)
 
 if TYPE_CHECKING:
     from pireps_torch.rollout import Trajectories
@@ -53,10 +65,17 @@ class LinearQuadraticTask(TaskDefaults):
         check_positive("dt", dt)
         check_positive("noise_std", noise_std)
         check_positive("temperature", temperature)
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        kw = {"dtype": resolve_dtype(dtype), "device": check_device("device", device)}
         self.A = torch.as_tensor(A, **kw)
         self.B = torch.as_tensor(B, **kw)
+        if self.A.ndim != 2 or self.A.shape[0] != self.A.shape[1] or self.A.shape[0] == 0:
+            raise ConfigError(f"A must be a square (n, n) matrix, got shape {tuple(self.A.shape)}")
         n = self.A.shape[-1]
+        if self.B.ndim != 2 or self.B.shape[0] != n or self.B.shape[1] == 0:
+            raise ConfigError(f"B must have shape (n={n}, m) (n the size of A), got {tuple(self.B.shape)}")
+        for name, value in (("A", self.A), ("B", self.B)):
+            if not bool(torch.isfinite(value).all()):
+                raise ConfigError(f"{name} must be finite, got {value.tolist()}")
         self.state_cost = torch.as_tensor(state_cost, **kw)
         if self.state_cost.shape != (n, n):
             raise ValueError(f"state_cost must have shape ({n}, {n}), got {tuple(self.state_cost.shape)}")
@@ -82,11 +101,13 @@ class LinearQuadraticTask(TaskDefaults):
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """x_0 ~ N(initial_mean, diag(initial_std²)), shape (N, n)."""
+        num_samples = check_initial_state_call(self, num_samples, generator)
         xi = standard_normal((num_samples, self.state_dim), generator=generator, **self._kw)
         return self.initial_mean + xi * self.initial_std
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:
         """−½ x_tᵀ Q x_t for t ≥ 1 (0 at t = 0), (T+1, N, n) → (T+1, N)."""
+        check_states(self, states)
         r = -0.5 * ((states @ self.state_cost) * states).sum(-1)
         r[0] = 0.0
         return r
@@ -115,6 +136,7 @@ class LinearQuadraticTask(TaskDefaults):
 
     def metrics(self, trajectories: Trajectories) -> dict[str, float]:
         """Mean final squared distance to the origin."""
+        check_states(self, getattr(trajectories, "states", None), "trajectories.states")
         return {"final_state_sq": float((trajectories.states[-1] ** 2).sum(-1).mean())}
 
 

@@ -8,9 +8,16 @@ from typing import TYPE_CHECKING
 import torch
 
 from pireps_torch.dynamics import NLinkPendulum
-from pireps_torch.tasks.base import TaskDefaults, control_noise_cov, resolve_dtype
+from pireps_torch.tasks.base import (
+    TaskDefaults,
+    check_initial_state_call,
+    check_states,
+    control_noise_cov,
+    resolve_dtype,
+)
 from pireps_torch.validation import (
     check_choice,
+    check_device,
     check_int_at_least,
     check_non_negative,
     check_positive,
@@ -99,7 +106,7 @@ class SwingUpTask(TaskDefaults):
         check_non_negative("initial_angle_spread", initial_angle_spread)
         check_non_negative("initial_velocity_spread", initial_velocity_spread)
         check_positive("success_threshold", success_threshold)
-        kw = {"dtype": resolve_dtype(dtype), "device": torch.device(device)}
+        kw = {"dtype": resolve_dtype(dtype), "device": check_device("device", device)}
         self.num_links, self.horizon, self.temperature = num_links, horizon, float(temperature)
         self.reward_steps, self.success_threshold = reward_steps, float(success_threshold)
         self.angle_weight, self.velocity_weight = float(angle_weight), float(velocity_weight)
@@ -130,6 +137,7 @@ class SwingUpTask(TaskDefaults):
 
     def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Hanging down with a small uniform spread, shape (N, 2n)."""
+        num_samples = check_initial_state_call(self, num_samples, generator)
         n = self.num_links
         u = torch.rand(num_samples, 2 * n, generator=generator, **self._kw) * 2 - 1
         spread = torch.tensor([self.angle_spread] * n + [self.velocity_spread] * n, **self._kw)
@@ -139,6 +147,7 @@ class SwingUpTask(TaskDefaults):
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:
         """−(w_q qᵀq + w_q̇ q̇ᵀq̇) on the last ``reward_steps`` states, (T+1, N, n) → (T+1, N)."""
+        check_states(self, states)
         n, rewarded = self.num_links, states[-self.reward_steps :]
         # Only the rewarded steps are computed: the others are zeros, so no temporary spans T.
         cost = self.angle_weight * rewarded[..., :n].square().sum(-1)
@@ -155,6 +164,7 @@ class SwingUpTask(TaskDefaults):
 
     def metrics(self, trajectories: Trajectories) -> dict[str, float]:
         """Balance error (rad) and success rate of a batch of rollouts (ALGORITHM.md §5)."""
+        check_states(self, getattr(trajectories, "states", None), "trajectories.states")
         rms = self.balance_rms(trajectories.states)
         return {
             "balance_error": float(rms.mean()),
