@@ -87,9 +87,7 @@ def resolve_dtype(dtype: torch.dtype | str) -> torch.dtype:
         return dtype
     if isinstance(dtype, str) and dtype in _DTYPES:
         return _DTYPES[dtype]
-    raise ConfigError(
-        f"dtype must be one of {sorted(_DTYPES)} (or torch.float32/torch.float64), got {dtype!r}"
-    )
+    raise ConfigError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
 
 
 # ---------------------------------------------------------------- arguments of library calls

@@ -311,7 +311,7 @@ def test_a_device_this_machine_lacks_is_refused_by_name(device):
 )
 def test_a_dtype_the_library_does_not_compute_in_is_refused(dtype):
     message = (
-        r"dtype must be one of \['float32', 'float64'\] \(or torch.float32/torch.float64\), got"
+        r"dtype must be one of \['float32', 'float64'\], got"
     )
     for build in (
         lambda: pt.SwingUpTask(dtype=dtype),
