@@ -65,6 +65,10 @@ def train(
         TrainingFailed: a numerical fault stopped the run; the last good checkpoint is kept.
         ConfigError: the parts do not fit together, or the resume point does not fit.
     """
+    if not isinstance(output_dir, (str, os.PathLike)):
+        raise TypeError(
+            f"output_dir must be a directory path (str or os.PathLike), got {output_dir!r}"
+        )
     settings = {
         "seed": seed,
         "iterations": iterations,
