@@ -1,5 +1,5 @@
 # Episode-based PI-REPS: one dual on x_0 whose weights fit every step.
 defaults:
-  - pireps
+  - pireps_paper
   - _self_
 weighting: episode

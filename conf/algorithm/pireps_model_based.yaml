@@ -6,7 +6,7 @@
 # Keys are PIREPSModelBased's constructor arguments.
 #   pireps-train algorithm=pireps_model_based algorithm/model=ensemble algorithm.pireps.time_pooling=2
 defaults:
-  - pireps@pireps         # the inner PI-REPS, algorithm/pireps under algorithm.pireps
+  - pireps_paper@pireps   # the inner PI-REPS, algorithm/pireps_paper under algorithm.pireps
   - model: linear         # the model learner, algorithm/model/<name> under algorithm.model
   - _self_
 _target_: pireps_torch.algorithms.model_based.PIREPSModelBased

@@ -15,5 +15,5 @@ algorithm:
 hydra:
   sweeper:
     params:
-      algorithm: pireps,pireps_pooled
+      algorithm: pireps_paper,pireps_pooled
       seed: 0,1,2

@@ -16,5 +16,5 @@ algorithm:
 hydra:
   sweeper:
     params:
-      algorithm: pireps,pireps_beyond
+      algorithm: pireps_paper,pireps_beyond
       seed: 0,1,2

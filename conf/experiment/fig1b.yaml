@@ -11,6 +11,6 @@ eval_every: 5
 hydra:
   sweeper:
     params:
-      algorithm: pireps,pireps_episode
+      algorithm: pireps_paper,pireps_episode
       algorithm.num_samples: 400,800,2000
       seed: range(0,10)

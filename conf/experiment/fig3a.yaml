@@ -5,6 +5,7 @@
 # Quick (ε ∈ {0.3, 0.9, 3}, 3 seeds, 100 iterations):     pireps-train +experiment=quick/fig3a
 defaults:
   - base/sweep
+  - override /algorithm: pireps_paper   # the paper's PI-REPS, whatever the default job uses
   - _self_
 iterations: 100
 eval_every: 5

@@ -6,6 +6,7 @@
 # Quick (init_std ∈ {0.001, 1, 4}, 3 seeds, 50 iterations):  pireps-train +experiment=quick/fig3b
 defaults:
   - base/sweep
+  - override /algorithm: pireps_paper   # the paper's PI-REPS, whatever the default job uses
   - _self_
 iterations: 100
 eval_every: 5

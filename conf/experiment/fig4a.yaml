@@ -7,6 +7,7 @@
 # Quick (σ_w ∈ {0.05, 0.25, √0.5}, 3 seeds, 100 iterations):  pireps-train +experiment=quick/fig4a
 defaults:
   - base/sweep
+  - override /algorithm: pireps_paper   # the paper's PI-REPS, whatever the default job uses
   - _self_
 iterations: 100
 eval_every: 5

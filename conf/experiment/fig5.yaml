@@ -8,6 +8,7 @@
 defaults:
   - base/sweep
   - override /task: quad_link
+  - override /algorithm: pireps_paper   # the paper's PI-REPS, whatever the default job uses
   - _self_
 iterations: 400
 eval_every: 10

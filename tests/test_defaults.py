@@ -1,0 +1,125 @@
+"""The paper-faithful config and what uses it: every option beyond the paper is off in
+`algorithm=pireps_paper`, and every reproduction experiment runs exactly that algorithm,
+whatever the default job (`algorithm=pireps`) becomes."""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import pytest
+from helpers import compose_config
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from pireps_torch.algorithms import PIREPS
+
+ROOT = Path(__file__).resolve().parents[1]
+# The reproduction experiments: the paper's figures, their quick variants and the curves.
+REPRODUCTIONS = sorted(
+    str(p.relative_to(ROOT / "conf" / "experiment").with_suffix(""))
+    for p in (ROOT / "conf" / "experiment").rglob("*.yaml")
+    if p.parts[-2] in ("experiment", "quick") and p.stem.startswith("fig")
+)
+# Comparisons of the paper-faithful algorithm with options beyond it (docs/beyond.md).
+COMPARISONS = ("beyond_default", "beyond_low_noise")
+# PIREPS's arguments that go beyond the paper, and the value that switches each off.
+BEYOND_THE_PAPER = {"entropy_loss_bound": None, "time_pooling": 0}
+# The paper's step-based PI-REPS (ALGORITHM.md §2, §5): N = 800, ε = 0.9.
+PAPER = {
+    "_target_": "pireps_torch.algorithms.PIREPS",
+    "num_samples": 800,
+    "kl_bound": 0.9,
+    "weighting": "step",
+    "use_features": True,
+    "dual_solver": "newton",
+    "dual_max_iterations": 200,
+    "dual_tolerance": 1e-8,
+    "dual_check_tolerance": 1e-6,
+    "entropy_loss_bound": None,
+    "time_pooling": 0,
+    "pool_covariance": True,
+}
+
+
+def _algorithm(*overrides: str) -> dict:
+    return OmegaConf.to_container(compose_config(*overrides).algorithm, resolve=True)
+
+
+def _jobs(experiment: str):
+    """Every job of an experiment's sweep: (its overrides, the composed config)."""
+    cfg = compose_config(f"+experiment={experiment}", hydra=True)
+    parser = OverridesParser.create()
+    sweep = {
+        key: [str(v) for v in parser.parse_override(f"{key}={value}").sweep_string_iterator()]
+        for key, value in cfg.hydra.sweeper.params.items()
+        if key != "seed"
+    }
+    for values in itertools.product(*sweep.values()):
+        overrides = [f"{k}={v}" for k, v in zip(sweep, values, strict=True)]
+        yield overrides, compose_config(f"+experiment={experiment}", *overrides, "seed=0", hydra=True)
+
+
+def _pireps_node(cfg) -> dict | None:
+    """The PIREPS a job runs (the nested one for model-based PI-REPS), or None (PI²)."""
+    node = OmegaConf.to_container(cfg.algorithm, resolve=True)
+    node = node.get("pireps", node)
+    return node if node["_target_"] == PAPER["_target_"] else None
+
+
+def test_the_paper_config_is_the_papers_algorithm_with_every_option_off():
+    assert _algorithm("algorithm=pireps_paper") == PAPER
+    assert instantiate(_algorithm("algorithm=pireps_paper")).constructor_arguments() == (
+        PIREPS().constructor_arguments()
+    )
+    assert set(BEYOND_THE_PAPER) <= set(PAPER)
+
+
+def test_the_constructor_defaults_are_the_paper():
+    """`pt.PIREPS()` in Python stays the paper's algorithm, whatever pireps-train defaults to."""
+    args = PIREPS().constructor_arguments()
+    assert {k: args[k] for k in BEYOND_THE_PAPER} == BEYOND_THE_PAPER
+
+
+@pytest.mark.parametrize("experiment", REPRODUCTIONS)
+def test_every_reproduction_runs_the_paper_config(experiment):
+    """Each job's PI-REPS is algorithm/pireps_paper plus only what the sweep itself sets."""
+    jobs = list(_jobs(experiment))
+    assert jobs
+    for overrides, cfg in jobs:
+        node = _pireps_node(cfg)
+        if node is None:  # the PI² baselines of Fig. 1a
+            assert cfg.algorithm._target_ == "pireps_torch.algorithms.PI2"
+            continue
+        assert {k: node[k] for k in BEYOND_THE_PAPER} == BEYOND_THE_PAPER, (experiment, overrides)
+        differs = {k for k in PAPER if node[k] != PAPER[k]}
+        assert differs <= {"num_samples", "kl_bound", "weighting", "use_features"}, differs
+
+
+def test_the_reproductions_do_not_follow_the_default_job():
+    """Changing algorithm/pireps (the default job) must not move any reproduction: none of
+    them selects it, by the config group or by a sweep."""
+    for experiment in (*REPRODUCTIONS, *COMPARISONS):
+        for overrides, cfg in _jobs(experiment):
+            assert cfg.hydra.runtime.choices.algorithm != "pireps", (experiment, overrides)
+    for method in ("pireps", "pireps_episode", "pireps_no_features"):
+        cfg = compose_config(f"+experiment/method={method}", hydra=True)
+        assert cfg.hydra.runtime.choices.algorithm.startswith("pireps_"), method
+
+
+@pytest.mark.parametrize("experiment", COMPARISONS)
+def test_the_comparisons_set_the_paper_config_beside_an_option(experiment):
+    settings = {}
+    for overrides, cfg in _jobs(experiment):
+        settings[overrides[0]] = {k: _pireps_node(cfg)[k] for k in BEYOND_THE_PAPER}
+    assert settings.pop("algorithm=pireps_paper") == BEYOND_THE_PAPER
+    assert len(settings) == 1 and next(iter(settings.values())) != BEYOND_THE_PAPER
+
+
+@pytest.mark.parametrize(
+    "variant", ["pireps_episode", "pireps_no_features", "pireps_pooled", "pireps_entropy"]
+)
+def test_the_variants_are_the_paper_config_plus_their_own_keys(variant):
+    own = {k: v for k, v in _algorithm(f"algorithm={variant}").items() if PAPER[k] != v}
+    assert len(own) == 1, own
