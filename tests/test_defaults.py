@@ -58,7 +58,10 @@ def _jobs(experiment: str):
     }
     for values in itertools.product(*sweep.values()):
         overrides = [f"{k}={v}" for k, v in zip(sweep, values, strict=True)]
-        yield overrides, compose_config(f"+experiment={experiment}", *overrides, "seed=0", hydra=True)
+        yield (
+            overrides,
+            compose_config(f"+experiment={experiment}", *overrides, "seed=0", hydra=True),
+        )
 
 
 def _pireps_node(cfg) -> dict | None:
