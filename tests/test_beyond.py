@@ -223,8 +223,8 @@ def test_beyond_config_composes_to_the_options():
 )
 def test_beyond_experiments_compose(experiment, option):
     swept = _compose(f"+experiment={experiment}", hydra=True).hydra.sweeper.params
-    assert swept["algorithm"] == f"pireps,{option}" and swept["seed"] == "0,1,2"
-    for algorithm in ("pireps", option):
+    assert swept["algorithm"] == f"pireps_paper,{option}" and swept["seed"] == "0,1,2"
+    for algorithm in ("pireps_paper", option):
         cfg = _compose(f"+experiment={experiment}", f"algorithm={algorithm}")
         parts = build(cfg)
         assert parts["algorithm"].num_samples == 800
