@@ -43,6 +43,7 @@ SUCCESS_TAG = "eval/success_rate"
 SUCCESS_LEVEL = 0.5  # "iterations to success": first evaluation with this success rate
 LABELS = {  # the paper's names for the methods
     "pireps": "PI-REPS",
+    "pireps_paper": "PI-REPS",
     "pireps_no_features": "No features",
     "pireps_episode": "PI-REPS episode-based",
     "pi2_feedback": "PI² feedback",
