@@ -1,5 +1,5 @@
 # pireps-train: the default job is step-based PI-REPS on the double-link swing-up
-# (ALGORITHM.md §5: N = 800, ε = 0.9, σ_w = √0.5, 100 iterations).
+# (docs/algorithm.md §5: N = 800, ε = 0.9, σ_w = √0.5, 100 iterations).
 defaults:
   - task: double_link
   - algorithm: pireps

@@ -1,4 +1,4 @@
-"""Evaluation of the mean policy under control noise (ALGORITHM.md §5)."""
+"""Evaluation of the mean policy under control noise (docs/algorithm.md §5)."""
 
 from __future__ import annotations
 

@@ -118,7 +118,7 @@ def project_psd(cov: torch.Tensor, min_eigenvalue: float) -> torch.Tensor:
     """The symmetric matrix with eigenvalues floored at ``min_eigenvalue``, shape as ``cov``.
 
     This is the projection onto the cone of matrices ⪰ min_eigenvalue·I in the Frobenius
-    norm (ALGORITHM.md §2 step 5: Σ_t = Cov_w − Σ_ε, floored).
+    norm (docs/algorithm.md §2 step 5: Σ_t = Cov_w − Σ_ε, floored).
     """
     sym = 0.5 * (cov + cov.transpose(-1, -2))
     evals, evecs = torch.linalg.eigh(sym)

@@ -45,7 +45,7 @@ def swing_up_states(
     """One rollout of the mean policy u = μ_t(x): states x_0 … x_T, shape (T+1, n_x).
 
     Args:
-        noise: under the control noise (as the evaluation, ALGORITHM.md §5) or without it.
+        noise: under the control noise (as the evaluation, docs/algorithm.md §5) or without it.
         generator: draws x_0 (and the noise).
     """
     traj = rollout(task, policy, 1, generator=generator, deterministic=True, control_noise=noise)

@@ -1,4 +1,4 @@
-"""Batched sampling of N trajectories under a policy (ALGORITHM.md §2 step 1)."""
+"""Batched sampling of N trajectories under a policy (docs/algorithm.md §2 step 1)."""
 
 from __future__ import annotations
 
@@ -127,7 +127,7 @@ def rollout(
         num_samples: N.
         generator: the only source of randomness (x_0, exploration, control noise, and the
             process noise of a stochastic dynamics, whose ``step`` it is passed to).
-        deterministic: run the mean policy (evaluation, ALGORITHM.md §5).
+        deterministic: run the mean policy (evaluation, docs/algorithm.md §5).
         control_noise: False runs the system without its control noise (ε ≡ 0; e.g. to draw
             the nominal movement); the densities are then those of ε = 0.
 

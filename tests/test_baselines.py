@@ -1,4 +1,4 @@
-"""The paper's baselines (ALGORITHM.md §3): PI² weights, every algorithm config runs, open loop."""
+"""The paper's baselines (docs/algorithm.md §3): PI² weights, every algorithm config runs, open loop."""
 
 from __future__ import annotations
 

@@ -26,7 +26,7 @@ REPRODUCTIONS = sorted(
 COMPARISONS = ("beyond_default", "beyond_low_noise")
 # PIREPS's arguments that go beyond the paper, and the value that switches each off.
 BEYOND_THE_PAPER = {"entropy_loss_bound": None, "time_pooling": 0}
-# The paper's step-based PI-REPS (ALGORITHM.md §2, §5): N = 800, ε = 0.9.
+# The paper's step-based PI-REPS (docs/algorithm.md §2, §5): N = 800, ε = 0.9.
 PAPER = {
     "_target_": "pireps_torch.algorithms.PIREPS",
     "num_samples": 800,

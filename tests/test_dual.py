@@ -1,4 +1,4 @@
-"""The PI-REPS dual (ALGORITHM.md §2 step 4): its identities, its form, its numerics."""
+"""The PI-REPS dual (docs/algorithm.md §2 step 4): its identities, its form, its numerics."""
 
 from __future__ import annotations
 

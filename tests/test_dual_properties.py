@@ -1,4 +1,4 @@
-"""Property-based tests of the dual (ALGORITHM.md §2 step 4): whatever the input, the weights
+"""Property-based tests of the dual (docs/algorithm.md §2 step 4): whatever the input, the weights
 are a finite probability vector within the KL bound.
 
 Hypothesis draws random, degenerate (ties, constant values, constant or duplicated

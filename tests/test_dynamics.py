@@ -1,4 +1,4 @@
-"""The dynamics against independent formulas (ALGORITHM.md §1, §5)."""
+"""The dynamics against independent formulas (docs/algorithm.md §1, §5)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from pireps_torch.dynamics import Dynamics, LinearGaussianDynamics, NLinkPendulum
 
 G = 9.81
-TASK_DT = 0.066  # ALGORITHM.md §5
+TASK_DT = 0.066  # docs/algorithm.md §5
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -36,7 +36,7 @@ def random_states(num: int, n: int, seed: int, speed: float = 2.0) -> torch.Tens
 
 
 def hanging_down(num: int, n: int, seed: int) -> torch.Tensor:
-    """x_0 of the swing-up tasks (ALGORITHM.md §5)."""
+    """x_0 of the swing-up tasks (docs/algorithm.md §5)."""
     g = generator(seed)
     x = torch.zeros(num, 2 * n, dtype=torch.float64)
     x[:, :n] = (torch.rand(num, n, generator=g, dtype=torch.float64) * 2 - 1) * 0.05

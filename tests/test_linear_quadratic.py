@@ -1,4 +1,4 @@
-"""The exact check of ALGORITHM.md §6: on a linear system PI-REPS converges to the Riccati gains."""
+"""The exact check of docs/algorithm.md §6: on a linear system PI-REPS converges to the Riccati gains."""
 
 from __future__ import annotations
 

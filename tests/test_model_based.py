@@ -1,4 +1,4 @@
-"""Model-based PI-REPS (ALGORITHM.md §4): the model learner and the trainer mode."""
+"""Model-based PI-REPS (docs/algorithm.md §4): the model learner and the trainer mode."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Every policy family against the protocol: recovery, weights as repetition, PD, round trip.
 
 The linear-Gaussian policy's exact checks live in test_policy.py; here the MLP and the
-Gaussian mixture are held to the same specification (ALGORITHM.md §2 step 5), within
+Gaussian mixture are held to the same specification (docs/algorithm.md §2 step 5), within
 tolerance where the fit is iterative.
 """
 

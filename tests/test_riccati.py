@@ -1,4 +1,4 @@
-"""ALGORITHM.md §6 beyond the double integrator: on a coupled linear-Gaussian system with
+"""docs/algorithm.md §6 beyond the double integrator: on a coupled linear-Gaussian system with
 4 states and 2 controls, step-based PI-REPS converges to the finite-horizon Riccati gains."""
 
 from __future__ import annotations

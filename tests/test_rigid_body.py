@@ -33,7 +33,7 @@ def _relative_error(actual: np.ndarray, expected: np.ndarray) -> float:
 
 
 def chain_mjcf(num_links: int, substeps: int = 10, dt: float = 0.066) -> str:
-    """The n-link chain of `NLinkPendulum` (ALGORITHM.md §1) as MJCF: relative hinge angles
+    """The n-link chain of `NLinkPendulum` (docs/algorithm.md §1) as MJCF: relative hinge angles
     about +y, all links up (+z) at q = 0, explicit inertias, damping = friction, motors
     clipped at ±LIMIT; MuJoCo's Euler integrator without eulerdamp is semi-implicit Euler."""
     body = ""
@@ -121,7 +121,7 @@ def test_chain_matches_mujoco_and_the_analytic_pendulum(mujoco, tmp_path, num_li
     ours = dynamics.forward_dynamics(q, qd, u)
     assert ours.dtype == torch.float64 and ours.shape == (64, num_links)
     assert _relative_error(ours.numpy(), _mujoco_qacc(mujoco, path, q, qd, u)) < TOLERANCE
-    # The same relative angles as ALGORITHM.md §1: q̈ equals NLinkPendulum's for sat(ũ).
+    # The same relative angles as docs/algorithm.md §1: q̈ equals NLinkPendulum's for sat(ũ).
     pendulum = _pendulum(num_links)
     analytic = pendulum.forward_dynamics(q, qd, pendulum.saturate(u))
     assert _relative_error(ours.numpy(), analytic.numpy()) < TOLERANCE

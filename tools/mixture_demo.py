@@ -98,7 +98,7 @@ def two_plans(
 
 def one_fit(task: ObstacleTask, seed: int, num_samples: int = 4000) -> dict:
     """Every family fitted once, with equal weights, to rollouts of the two plans: the weighted ML
-    step of ALGORITHM.md §2 on a bimodal target. Each fitted policy is then sampled."""
+    step of docs/algorithm.md §2 on a bimodal target. Each fitted policy is then sampled."""
     dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
     generator = torch.Generator().manual_seed(seed)
     batch = two_plans(task, num_samples, generator)

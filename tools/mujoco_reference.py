@@ -6,7 +6,7 @@ q ← q + h q̇), and with ``<flag eulerdamp="disable"/>`` the joint damping is 
 friction term is; the timestep is dt / substeps and each control is held for ``substeps``
 MuJoCo steps; the inertias are set explicitly (uniform rods, m l²/12 about the centre of mass,
 so no geometry contributes mass); contacts are off. Joint i is a hinge about +y at the end of
-link i−1, q = 0 is all links pointing up (+z), as ALGORITHM.md §1. Motors saturate ũ at
+link i−1, q = 0 is all links pointing up (+z), as docs/algorithm.md §1. Motors saturate ũ at
 ``ctrlrange``, as our ``torque_limit``.
 
 Only `tools/bench.py` uses this module; the library never imports mujoco.

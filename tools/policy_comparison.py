@@ -6,7 +6,7 @@
 Each run is exactly ``pireps-train policy=<name> seed=<s> [overrides]`` (the same Hydra
 config, built by `pireps_torch.cli.build`, trained by `Trainer`; outputs under a temporary
 directory): double-link swing-up, step-based PI-REPS, N = 800, 100 iterations, evaluation on
-1000 noisy rollouts of the deterministic controller every 10 iterations (ALGORITHM.md §5).
+1000 noisy rollouts of the deterministic controller every 10 iterations (docs/algorithm.md §5).
 Prints a markdown table: final balance error and success rate, the first evaluated
 iteration that meets the targets (balance error ≤ 0.15 rad and success ≥ 80%), wall time and
 the mean seconds per fit.

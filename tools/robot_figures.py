@@ -6,7 +6,7 @@
 writes ``<name>_curves.png`` (evaluation target error and success rate against iterations,
 each seed and their mean), and for the first run's final policy ``<name>_motion.png`` (a
 strip of frames of one evaluation rollout: the mean policy under the control noise,
-ALGORITHM.md §5) and ``<name>_motion.gif``, rendered by MuJoCo's offscreen renderer (needs
+docs/algorithm.md §5) and ``<name>_motion.gif``, rendered by MuJoCo's offscreen renderer (needs
 OpenGL: ``MUJOCO_GL=egl`` or ``osmesa``). Prints the final figures of each run and the
 wall time, as a Markdown row.
 """

@@ -1,4 +1,4 @@
-# PI² / PoWER weighting with the time-varying linear feedback fit (ALGORITHM.md §3):
+# PI² / PoWER weighting with the time-varying linear feedback fit (docs/algorithm.md §3):
 # d_t ∝ exp(h (S_t − max S_t)/(max S_t − min S_t)) per step, then the PI-REPS fit.
 # Keys are PI2's constructor arguments.
 _target_: pireps_torch.algorithms.PI2

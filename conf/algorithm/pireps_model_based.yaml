@@ -1,4 +1,4 @@
-# Model-based PI-REPS (ALGORITHM.md §4, paper §4.1 / Fig. 4b): a learned model of the system
+# Model-based PI-REPS (docs/algorithm.md §4, paper §4.1 / Fig. 4b): a learned model of the system
 # (algorithm/model: linear, the paper's time-varying linear-Gaussian models, or ensemble, an
 # MLP ensemble), a full PI-REPS (algorithm.pireps: every key of algorithm/pireps) on virtual
 # rollouts from it. Each iteration (= one model fit) collects real rollouts (initial_rollouts

@@ -1,4 +1,4 @@
-# Step-based PI-REPS (ALGORITHM.md §2). Keys are PIREPS's constructor arguments.
+# Step-based PI-REPS (docs/algorithm.md §2). Keys are PIREPS's constructor arguments.
 _target_: pireps_torch.algorithms.PIREPS
 num_samples: 800          # N
 kl_bound: 0.9             # ε

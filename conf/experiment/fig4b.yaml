@@ -1,5 +1,5 @@
 # @package _global_
-# Fig. 4b: model-based PI-REPS (ALGORITHM.md §4) on the double-link swing-up, σ_w = √0.5.
+# Fig. 4b: model-based PI-REPS (docs/algorithm.md §4) on the double-link swing-up, σ_w = √0.5.
 # The paper's protocol: 25 initial real episodes, 5 per iteration, 1000 virtual rollouts per
 # update; 56 iterations = 300 real episodes (train/samples counts them: plot with --x samples).
 # The model is a bootstrap ensemble of five MLPs over all time steps (algorithm/model=ensemble,

@@ -1,5 +1,5 @@
 # Open-loop controls: the time-varying linear-Gaussian policy with K_t ≡ 0 (iterative PI
-# control, ALGORITHM.md §3). `algorithm=pi2_open_loop` selects it.
+# control, docs/algorithm.md §3). `algorithm=pi2_open_loop` selects it.
 defaults:
   - linear_gaussian
   - _self_

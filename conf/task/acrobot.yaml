@@ -1,7 +1,7 @@
 # The acrobot of dm_control's suite (only the elbow is actuated, |ctrl| <= 1, gear 2: 2 N·m),
 # swung up from hanging down: dm_control's own reward shape, the tip's distance to the
 # model's target site (0, 0, 4) on every state (a quadratic cost here), and the paper's
-# success test on the final states (ALGORITHM.md §5): the tip within 0.2 m RMS of the target
+# success test on the final states (docs/algorithm.md §5): the tip within 0.2 m RMS of the target
 # over the last 20 states (1 s). Needs dm_control installed (pip install
 # 'pireps_torch[robots]'); docs/robots.md.
 defaults:

@@ -1,4 +1,4 @@
-# Double-link swing-up (ALGORITHM.md §5). Keys are SwingUpTask's constructor arguments.
+# Double-link swing-up (docs/algorithm.md §5). Keys are SwingUpTask's constructor arguments.
 _target_: pireps_torch.tasks.SwingUpTask
 num_links: 2
 dt: 0.066

@@ -1,4 +1,4 @@
-# The authors' MATLAB model of the double link (ALGORITHM.md §5 "toolbox"): inertia
+# The authors' MATLAB model of the double link (docs/algorithm.md §5 "toolbox"): inertia
 # m (l² + 1e-4)/3 about the centre of mass, explicit Euler with 1e-4 s substeps, the command
 # clipped before the noise is added, velocity weights 1e3. Slow; for comparison only.
 defaults:

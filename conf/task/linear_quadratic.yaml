@@ -1,4 +1,4 @@
-# A double integrator with quadratic state cost: p* is known in closed form (ALGORITHM.md §6).
+# A double integrator with quadratic state cost: p* is known in closed form (docs/algorithm.md §6).
 _target_: pireps_torch.tasks.double_integrator
 dt: 0.1
 horizon: 25

@@ -1,4 +1,4 @@
-# Quad-link swing-up (ALGORITHM.md §5): the double link's settings with four links and
+# Quad-link swing-up (docs/algorithm.md §5): the double link's settings with four links and
 # |u| ≤ 20 N·m. Keys are SwingUpTask's constructor arguments.
 defaults:
   - double_link

@@ -1,4 +1,4 @@
-# The authors' MATLAB model of the quad link (ALGORITHM.md §5 "toolbox"): as the double-link
+# The authors' MATLAB model of the quad link (docs/algorithm.md §5 "toolbox"): as the double-link
 # toolbox variant, with dt = 0.033 s, no friction and initial spread ±0.01.
 # The authors used ε = 0.6 here: add algorithm.kl_bound=0.6.
 defaults:

@@ -1,4 +1,4 @@
-"""State features for the dual's baseline θᵀφ(x) (ALGORITHM.md §2 step 3)."""
+"""State features for the dual's baseline θᵀφ(x) (docs/algorithm.md §2 step 3)."""
 
 from __future__ import annotations
 

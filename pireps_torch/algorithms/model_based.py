@@ -1,4 +1,4 @@
-"""Model-based PI-REPS (ALGORITHM.md §4; paper §4.1, Fig. 4b).
+"""Model-based PI-REPS (docs/algorithm.md §4; paper §4.1, Fig. 4b).
 
 The real trajectories only train a model; the policy learns from virtual ones. Each
 iteration the trainer hands over the newest real batch (``rollouts_at``: ``initial_rollouts``

@@ -1,4 +1,4 @@
-"""Model learners of model-based PI-REPS (ALGORITHM.md §4): what a learned model of the real
+"""Model learners of model-based PI-REPS (docs/algorithm.md §4): what a learned model of the real
 system must provide, and the two shipped ones.
 
 `PIREPSModelBased` keeps the buffer of every real transition; each iteration it hands the

@@ -1,6 +1,6 @@
 """The paper's PI baselines: PI²-style range-scaled weights, then the shared weighted ML fit.
 
-ALGORITHM.md §3. Per time step t, the path value to come S_t^i = A_t^i (rewards to come /λ
+docs/algorithm.md §3. Per time step t, the path value to come S_t^i = A_t^i (rewards to come /λ
 minus the log-ratio to come, `path_values`) is turned into weights
 
     d_t^i ∝ exp(h · (S_t^i − max_j S_t^j) / (max_j S_t^j − min_j S_t^j)),
@@ -29,7 +29,7 @@ from pireps_torch.validation import ConfigError, check_int_at_least, check_posit
 
 
 def pi2_weights(values: torch.Tensor, h: float) -> torch.Tensor:
-    """Range-scaled soft-max weights per row (ALGORITHM.md §3).
+    """Range-scaled soft-max weights per row (docs/algorithm.md §3).
 
     Args:
         values: S, shape (T, N) (any leading shape; the soft-max runs over the last dim).

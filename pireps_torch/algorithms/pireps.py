@@ -1,6 +1,6 @@
 """PI-REPS (Gómez et al. 2014): weights from the dual, then weighted maximum likelihood.
 
-ALGORITHM.md §2. One `update` takes a batch of trajectories sampled from the current policy,
+docs/algorithm.md §2. One `update` takes a batch of trajectories sampled from the current policy,
 computes the values A_t, solves the step-based (one dual per t) or episode-based (one dual on
 x_0) problem, and refits the policy to (x_t, ũ_t) with the resulting weights.
 """
@@ -144,7 +144,7 @@ class PIREPS(AlgorithmDefaults):
     def weights(
         self, trajectories: Trajectories, temperature: float, state: PIREPSState
     ) -> tuple[WeightResult, PIREPSState]:
-        """Solve the dual(s) for a batch of trajectories (ALGORITHM.md §2 steps 2–4)."""
+        """Solve the dual(s) for a batch of trajectories (docs/algorithm.md §2 steps 2–4)."""
         values = path_values(trajectories, temperature)  # (T, N)
         states = trajectories.states[:-1].to(torch.float64)  # x_0 … x_{T-1}, (T, N, n)
         if self.weighting == "episode":
@@ -261,7 +261,7 @@ def own_step_covariance(
 ) -> dict[str, float]:
     """Refit each step's exploration covariance from its own samples, in place:
     Σ_t = Σ_i w_ti r_ti r_tiᵀ − Σ_ε with r = ũ − μ_t(x), floored at the policy's ``min_std``
-    (ALGORITHM.md §2 step 5 with the mean already fitted).
+    (docs/algorithm.md §2 step 5 with the mean already fitted).
 
     Args:
         policy: with `HasStepMeans` and `HasExplorationCovariance`.
@@ -276,7 +276,7 @@ def weighted_ml_update(
     task: Task, policy: Policy, trajectories: Trajectories, weights: torch.Tensor,
     *, time_pooling: int = 0, pool_covariance: bool = True,
 ) -> dict[str, float]:
-    """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (ALGORITHM.md §2 step 5).
+    """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (docs/algorithm.md §2 step 5).
 
     The fit every weighting shares: PI-REPS, PI² with feedback and open-loop PI control differ
     only in ``weights`` (and the open-loop policy's K_t ≡ 0).

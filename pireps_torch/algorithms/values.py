@@ -1,4 +1,4 @@
-"""Path values to come (ALGORITHM.md §2 step 2)."""
+"""Path values to come (docs/algorithm.md §2 step 2)."""
 
 from __future__ import annotations
 

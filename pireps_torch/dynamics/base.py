@@ -1,6 +1,6 @@
 """The `Dynamics` protocol: a batched, discrete-time map x_{t+1} = F_t(x_t, ũ_t).
 
-ALGORITHM.md §1: ``ũ`` is the *total* control (policy command plus control noise);
+docs/algorithm.md §1: ``ũ`` is the *total* control (policy command plus control noise);
 torque saturation, if any, is part of ``F``.
 """
 
@@ -69,7 +69,7 @@ class HasJointPositions(Protocol):
 
 
 def clip_torque(u: torch.Tensor, limit: torch.Tensor | None) -> torch.Tensor:
-    """sat(ũ) = clip(ũ, −limit, limit) per entry, the identity without a limit (ALGORITHM.md §1).
+    """sat(ũ) = clip(ũ, −limit, limit) per entry, the identity without a limit (docs/algorithm.md §1).
 
     Shapes: u (..., m), limit (m,) or None → (..., m).
     """

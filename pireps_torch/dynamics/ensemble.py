@@ -1,4 +1,4 @@
-"""A learned global model of a system: a bootstrap ensemble of MLPs (ALGORITHM.md §4).
+"""A learned global model of a system: a bootstrap ensemble of MLPs (docs/algorithm.md §4).
 
 The per-step linear models of `pireps_torch.dynamics.learned` are the paper's model class;
 on the double-link swing-up at σ_w = √0.5 they cannot fit the spread of the states (held-out

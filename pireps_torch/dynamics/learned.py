@@ -1,4 +1,4 @@
-"""Learned time-varying linear-Gaussian models of a system (ALGORITHM.md §4).
+"""Learned time-varying linear-Gaussian models of a system (docs/algorithm.md §4).
 
 One model per time step, x_{t+1} ~ N(A_t x_t + B_t ũ_t + a_t, Σ_t), fitted by ridge-regularised
 maximum likelihood on real transitions, batched over t. The fit is the conditional of a
@@ -159,7 +159,7 @@ class ModelDynamics:
     """What every learned model does around its own prediction, as a `Dynamics`.
 
     ``step`` clips ũ to the actuators' torque limit (the real system's known saturation,
-    ALGORITHM.md §1), asks the subclass's ``_next`` for x_{t+1}, and clips that to the
+    docs/algorithm.md §1), asks the subclass's ``_next`` for x_{t+1}, and clips that to the
     region the real data cover, if given.
 
     Args:

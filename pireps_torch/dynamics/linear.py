@@ -1,6 +1,6 @@
 """Linear-Gaussian dynamics x_{t+1} = A_t x_t + B_t ũ_t + a_t + w_t, w_t ~ N(0, Σ_t).
 
-The exact check of ALGORITHM.md §6 runs on it, and the model-based variant (§4) rolls out its
+The exact check of docs/algorithm.md §6 runs on it, and the model-based variant (§4) rolls out its
 fitted per-step models with it. Each of A, B, a, Σ is either constant or given per time step.
 """
 

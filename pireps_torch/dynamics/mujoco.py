@@ -1,13 +1,13 @@
 """Any MuJoCo model (MJCF or URDF) as a batched `Dynamics`, stepped by MuJoCo's C code.
 
 State x = (qpos, qvel[, act]), size nq + nv + na; action ũ = ``ctrl``, size nu
-(ALGORITHM.md §1: ũ is the total control, command plus noise). One control step holds
+(docs/algorithm.md §1: ũ is the total control, command plus noise). One control step holds
 sat(ũ) = clip(ũ, ctrlrange) for ``frame_skip`` MuJoCo steps (``mj_step``, with the model's
 own integrator, contacts and constraints), for all N states in one call of a persistent
 ``mujoco.rollout.Rollout`` thread pool; the policy is evaluated in torch between the calls,
 so the loop is closed at every control step.
 
-A control step is a pure function of (t, x, ũ), as the likelihood ratios of ALGORITHM.md §1
+A control step is a pure function of (t, x, ũ), as the likelihood ratios of docs/algorithm.md §1
 require: every step starts from MuJoCo's state set from x alone, with
 
 - ``qacc_warmstart`` (the constraint solver's starting point) zero, not carried over from
@@ -202,7 +202,7 @@ class MujocoDynamics:
         return dict(self._arguments)
 
     def saturate(self, u: torch.Tensor) -> torch.Tensor:
-        """sat(ũ) = clip(ũ, ctrlrange) per actuator (ALGORITHM.md §1), (..., nu) → (..., nu)."""
+        """sat(ũ) = clip(ũ, ctrlrange) per actuator (docs/algorithm.md §1), (..., nu) → (..., nu)."""
         u = torch.as_tensor(u, dtype=self.dtype, device=self.device)
         return torch.maximum(torch.minimum(u, self.ctrl_high), self.ctrl_low)
 
@@ -259,7 +259,7 @@ class MujocoDynamics:
         u: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Advance one control step of dt with sat(ũ) held constant (ALGORITHM.md §1).
+        """Advance one control step of dt with sat(ũ) held constant (docs/algorithm.md §1).
 
         Args:
             t: control step index (sets MuJoCo's time = t · dt).

@@ -1,6 +1,6 @@
-"""The planar n-link pendulum of the paper's swing-up tasks (ALGORITHM.md §1, §5).
+"""The planar n-link pendulum of the paper's swing-up tasks (docs/algorithm.md §1, §5).
 
-Conventions (ALGORITHM.md §1): joint angles q_i are relative to the previous link, q = 0 is all
+Conventions (docs/algorithm.md §1): joint angles q_i are relative to the previous link, q = 0 is all
 links upright, the absolute angle of link i is θ_i = q_1 + … + q_i and the link points along
 (sin θ_i, cos θ_i) in the (x, z) plane, z up, gravity along −z. State x = [q, q̇] (size 2n),
 action = joint torques (size n); torque i acts between link i−1 and link i (joint 1 on the base).
@@ -95,7 +95,7 @@ class NLinkPendulum(SelfDescribing):
             l_i, in [0, 1].
         inertias: I_i about the centre of mass in kg·m²; None gives uniform rods, m_i l_i²/12.
         friction: viscous friction per joint in N·m·s.
-        torque_limit: symmetric clip of the total control ũ in N·m (ALGORITHM.md §1, the
+        torque_limit: symmetric clip of the total control ũ in N·m (docs/algorithm.md §1, the
             saturation is part of the dynamics); None means no clip.
         integrator: "semi_implicit_euler" (qd += h q̈(q, qd); q += h qd), "rk4" or "euler"
             (explicit).
@@ -343,7 +343,7 @@ class NLinkPendulum(SelfDescribing):
         u: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Advance one control step of dt with sat(ũ) held constant (ALGORITHM.md §1).
+        """Advance one control step of dt with sat(ũ) held constant (docs/algorithm.md §1).
 
         Args:
             t: control step index (unused: the system is time-invariant).

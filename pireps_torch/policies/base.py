@@ -2,7 +2,7 @@
 
 A policy is time-indexed: one object covers t = 0 … T−1. It commands u_t ~ π_t(·|x_t); the
 system adds the control noise ε_t ~ N(0, Σ_ε), so what acts is ũ_t = u_t + ε_t and every
-density the algorithms need is that of the *total* control, π̃_t(ũ|x) (ALGORITHM.md §1).
+density the algorithms need is that of the *total* control, π̃_t(ũ|x) (docs/algorithm.md §1).
 
 The families (``pireps_torch.policies``), all on the shared `GaussianPolicy` base:
 
@@ -54,7 +54,7 @@ class Policy(Protocol):
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """The deterministic command μ_t(x), shape (..., m) for x of shape (..., n).
 
-        What the policy commands without exploration; the evaluation of ALGORITHM.md §5 runs
+        What the policy commands without exploration; the evaluation of docs/algorithm.md §5 runs
         it. For the Gaussian families it is the mean of π_t; a mixture may instead return the
         mean of its most probable expert (the mixture's mean averages its modes).
         """
@@ -64,7 +64,7 @@ class Policy(Protocol):
         """The controller a user runs: the deterministic command `mean`, (..., m).
 
         The command is not saturated: the task's dynamics clips what acts to its torque
-        limit (ALGORITHM.md §1). On a system of your own apply the same limit with
+        limit (docs/algorithm.md §1). On a system of your own apply the same limit with
         ``task.saturate(policy.act(t, x))``.
 
         Example:
@@ -109,7 +109,7 @@ class Policy(Protocol):
         weights: torch.Tensor,
         noise_cov: torch.Tensor,
     ) -> dict[str, float]:
-        """Weighted maximum likelihood (ALGORITHM.md §2 step 5), in place.
+        """Weighted maximum likelihood (docs/algorithm.md §2 step 5), in place.
 
         Maximises Σ_i w_ti log π̃_t(ũ_ti|x_ti) for every t, for the density of the total
         control, so the policy's own exploration excludes the noise the system adds: for

@@ -2,7 +2,7 @@
 
 Each family commands u ~ N(μ_t(x), Σ_t) (a mixture: per expert) and fits Σ_t the same way,
 the weighted residual covariance of the total control minus the control noise, projected
-onto {Σ ⪰ min_std² I} (ALGORITHM.md §2 step 5). The base holds that, the exploration
+onto {Σ ⪰ min_std² I} (docs/algorithm.md §2 step 5). The base holds that, the exploration
 covariance buffer, `act`, `sample`, `exploration_std`, the constructor checks and
 `for_task`; a family adds its mean (`mean`, and `means` for all steps at once), its
 density (`log_prob`) and its fit (`fit`).
@@ -220,7 +220,7 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         """The learned controller without exploration: the command `mean`, (..., m).
 
         Not saturated: the task's dynamics clips what acts to ±``torque_limit``
-        (ALGORITHM.md §1); ``task.saturate(policy.act(t, x))`` is the command as the
+        (docs/algorithm.md §1); ``task.saturate(policy.act(t, x))`` is the command as the
         simulated system applies it, to send to a robot of your own.
         """
         return self.mean(t, x)
@@ -242,7 +242,7 @@ class GaussianPolicy(SelfDescribing, nn.Module):
 
     @torch.no_grad()
     def fit_exploration(self, total_cov: torch.Tensor, noise_cov: torch.Tensor) -> None:
-        """Σ = total_cov − Σ_ε projected onto {Σ ⪰ min_std² I}, in place (ALGORITHM.md §2 step 5).
+        """Σ = total_cov − Σ_ε projected onto {Σ ⪰ min_std² I}, in place (docs/algorithm.md §2 step 5).
 
         Shapes: total_cov like ``cov`` (the weighted covariance of ũ around the fitted
         mean), noise_cov (m, m).

@@ -1,4 +1,4 @@
-"""Time-varying linear-Gaussian policy π_t(u|x) = N(k_t + K_t x, Σ_t) (ALGORITHM.md §2 step 5)."""
+"""Time-varying linear-Gaussian policy π_t(u|x) = N(k_t + K_t x, Σ_t) (docs/algorithm.md §2 step 5)."""
 
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ gates g_tk(x) ∝ π_tk N(x; m_tk, S_tk):
     π̃_t(ũ|x) = Σ_k g_tk(x) N(ũ; b_tk + A_tk x, Σ_tk + Σ_ε).
 
 The policy commands u = b_tk + A_tk x + ξ, ξ ~ N(0, Σ_tk), with k ~ g_t(x). It is fitted by
-weighted EM on the joint likelihood Σ_i w_ti log p_t(x_ti, ũ_ti) (ALGORITHM.md §2 step 5; the
+weighted EM on the joint likelihood Σ_i w_ti log p_t(x_ti, ũ_ti) (docs/algorithm.md §2 step 5; the
 gates come from the x-marginal, the usual cluster-weighted / GMR form of a mixture of
 experts). In each M-step the expert's total covariance is the weighted residual covariance
 with Σ_ε subtracted and projected onto {Σ ⪰ min_std² I}, so every component stays positive
@@ -198,7 +198,7 @@ class MixturePolicy(GaussianPolicy):
         weights: torch.Tensor,
         noise_cov: torch.Tensor,
     ) -> dict[str, float]:
-        """Weighted EM for every step at once (ALGORITHM.md §2 step 5).
+        """Weighted EM for every step at once (docs/algorithm.md §2 step 5).
 
         Args:
             x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1. noise_cov: (m, m).

@@ -21,13 +21,13 @@ if TYPE_CHECKING:
 
 
 def control_noise_cov(noise_std: float, dt: float, action_dim: int, **kw) -> torch.Tensor:
-    """Σ_ε = Σ_u / dt with Σ_u = σ_w² I (ALGORITHM.md §1), shape (m, m)."""
+    """Σ_ε = Σ_u / dt with Σ_u = σ_w² I (docs/algorithm.md §1), shape (m, m)."""
     return (noise_std**2 / dt) * torch.eye(action_dim, **kw)
 
 
 @runtime_checkable
 class Task(Protocol):
-    """A finite-horizon path-integral control problem (ALGORITHM.md §1).
+    """A finite-horizon path-integral control problem (docs/algorithm.md §1).
 
     Attributes:
         dynamics: the system x_{t+1} = F(x_t, ũ_t).

@@ -1,4 +1,4 @@
-"""Linear dynamics with quadratic state rewards: the exact check of ALGORITHM.md §6."""
+"""Linear dynamics with quadratic state rewards: the exact check of docs/algorithm.md §6."""
 
 from __future__ import annotations
 
@@ -113,7 +113,7 @@ class LinearQuadraticTask(TaskDefaults):
         return r
 
     def riccati(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Gains and total-control covariances of p* (ALGORITHM.md §6).
+        """Gains and total-control covariances of p* (docs/algorithm.md §6).
 
         Finite-horizon LQR with control cost R = λΣ_ε⁻¹: P_T = Q, and for t = T−1 … 0,
         K_t = −(R + BᵀP_{t+1}B)⁻¹ BᵀP_{t+1}A, P_t = Q + AᵀP_{t+1}(A + BK_t).

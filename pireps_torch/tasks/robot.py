@@ -2,7 +2,7 @@
 
 The robot, its contacts and its actuators come from the model file; the task adds the
 horizon, quadratic costs on joint and end-effector targets over a final reward window, the
-control noise σ_w and temperature λ (so R = λ Σ_ε⁻¹, ALGORITHM.md §1), the initial-state
+control noise σ_w and temperature λ (so R = λ Σ_ε⁻¹, docs/algorithm.md §1), the initial-state
 distribution and a success test. ``pireps-train task=mujoco task.model=<file> ...``.
 """
 
@@ -37,7 +37,7 @@ def _finite(name: str, value: Any) -> float:
 class RobotTask:
     """Reach joint and/or end-effector targets with a MuJoCo robot, scored on a final window.
 
-    Reward on the last ``reward_steps`` states, zero before (ALGORITHM.md §1, r_t(x_t)):
+    Reward on the last ``reward_steps`` states, zero before (docs/algorithm.md §1, r_t(x_t)):
     r = −(w_q Σ_j (q_j − q*_j)² + w_v q̇ᵀq̇ + w_p |p(x) − p*(x)|²), with the joints j of
     ``joint_targets``, p the end effector's position and p* the target's (a fixed point, or a
     site/body of the model, which may move with the state, plus ``target_offset``).
@@ -169,7 +169,7 @@ class RobotTask:
                 "end_effector with target"
             )
 
-        # control noise Σ_ε = diag(σ_w²)/dt (ALGORITHM.md §1)
+        # control noise Σ_ε = diag(σ_w²)/dt (docs/algorithm.md §1)
         std = self._vector("noise_std", noise_std, dyn.action_dim, broadcast=True)
         if not bool((std > 0).all()):
             raise ConfigError(f"noise_std must be > 0, got {std.tolist()}")

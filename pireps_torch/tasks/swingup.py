@@ -1,4 +1,4 @@
-"""The n-link swing-up tasks of the paper (ALGORITHM.md §5)."""
+"""The n-link swing-up tasks of the paper (docs/algorithm.md §5)."""
 
 from __future__ import annotations
 
@@ -163,7 +163,7 @@ class SwingUpTask(TaskDefaults):
         return (q**2).mean(dim=(0, 2)).sqrt()
 
     def metrics(self, trajectories: Trajectories) -> dict[str, float]:
-        """Balance error (rad) and success rate of a batch of rollouts (ALGORITHM.md §5)."""
+        """Balance error (rad) and success rate of a batch of rollouts (docs/algorithm.md §5)."""
         check_states(self, getattr(trajectories, "states", None), "trajectories.states")
         rms = self.balance_rms(trajectories.states)
         return {

@@ -1,4 +1,4 @@
-"""The PI-REPS dual (ALGORITHM.md §2 step 4), scale-free, batched over independent problems.
+"""The PI-REPS dual (docs/algorithm.md §2 step 4), scale-free, batched over independent problems.
 
 Each problem b has values A_b (N,) and features φ_b (N, d). With z = (A − θᵀφ)/(η+1) the dual is
 

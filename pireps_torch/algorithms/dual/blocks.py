@@ -1,5 +1,5 @@
 """`solve_dual`: the arguments checked, the problems prepared and solved in blocks, large N
-warm-started from a subsample, failures given the fallback weights (ALGORITHM.md §2 step 4)."""
+warm-started from a subsample, failures given the fallback weights (docs/algorithm.md §2 step 4)."""
 
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def solve_dual(
     check_tolerance: float = 1e-6,
     overwrite_features: bool = False,
 ) -> DualSolution:
-    """Solve B independent PI-REPS duals and return their weights (ALGORITHM.md §2 step 4).
+    """Solve B independent PI-REPS duals and return their weights (docs/algorithm.md §2 step 4).
 
     Args:
         values: A, shape (B, N): path values (rewards/λ minus log-ratio to come).

@@ -1,4 +1,4 @@
-"""The LBFGS solver of the dual: torch.optim.LBFGS per problem (ALGORITHM.md §2 step 4)."""
+"""The LBFGS solver of the dual: torch.optim.LBFGS per problem (docs/algorithm.md §2 step 4)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ def solve_lbfgs(p: Problem, beta0: torch.Tensor, max_iterations: int, tol: float
     """torch.optim.LBFGS with strong-Wolfe line search, one optimiser per problem.
 
     Each problem gets its own curvature memory and step length (stacking them into one
-    optimiser couples them through a single line search, ALGORITHM.md §2). Rounds of LBFGS
+    optimiser couples them through a single line search, docs/algorithm.md §2). Rounds of LBFGS
     restart from the last iterate until the identities hold or the budget is spent.
     """
     batch, _, k = p.phi.shape

@@ -1,4 +1,4 @@
-"""The batched Levenberg–Marquardt damped Newton solver of the dual (ALGORITHM.md §2 step 4)."""
+"""The batched Levenberg–Marquardt damped Newton solver of the dual (docs/algorithm.md §2 step 4)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """The scale-free dual objective G, its closed-form derivatives, the weights and their KL,
-the solvers' stopping test and the identity check after solving (ALGORITHM.md §2 step 4,
+the solvers' stopping test and the identity check after solving (docs/algorithm.md §2 step 4,
 "Numerics" and "Derivatives"). Every solver uses these.
 
 With z = Ā/ν − θ̃ᵀφ and ν = 1/s + e^β (`problem.py`), the objective (g − max A)/s is
@@ -69,7 +69,7 @@ def identities(
 
 
 def derivatives(p: Problem, theta: torch.Tensor, beta: torch.Tensor):
-    """Closed-form gradient and Hessian of G in (θ̃, β) (ALGORITHM.md §2 "Derivatives").
+    """Closed-form gradient and Hessian of G in (θ̃, β) (docs/algorithm.md §2 "Derivatives").
 
     Returns:
         grad (B, k+1), hess (B, k+1, k+1), the feature residual E_w φ (B, k) and KL (B,).

@@ -1,5 +1,5 @@
 """The dual problem in scale-free form: the solution type, the checks of the inputs, and
-their preparation (centring, scaling, whitening, the residual values), ALGORITHM.md §2 step 4.
+their preparation (centring, scaling, whitening, the residual values), docs/algorithm.md §2 step 4.
 
 For values A (N,) and features φ (N, d) of one problem: with s the std of the residual
 of A on φ and Ā = (residual − max)/s, the temperature in units of s is ν = 1/s + e^β

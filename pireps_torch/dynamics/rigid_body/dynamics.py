@@ -1,4 +1,4 @@
-"""`RigidBodyDynamics`: a robot from an MJCF or URDF file as a batched `Dynamics` (ALGORITHM.md §1).
+"""`RigidBodyDynamics`: a robot from an MJCF or URDF file as a batched `Dynamics` (docs/algorithm.md §1).
 
 x = [q, q̇] (size 2n), ũ = one control per actuator (size k). Each control step of dt holds ũ
 and takes ``substeps`` semi-implicit Euler steps of h = dt / substeps, q̇ ← q̇ + h q̈(q, q̇, ũ),
@@ -203,7 +203,7 @@ class RigidBodyDynamics:
         u: torch.Tensor,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Advance one control step of dt with ũ held constant (ALGORITHM.md §1).
+        """Advance one control step of dt with ũ held constant (docs/algorithm.md §1).
 
         Args:
             t: control step index (unused: the system is time-invariant).
