@@ -24,15 +24,14 @@ from pireps_torch.policies import (
     Policy,
 )
 from pireps_torch.rollout import Trajectories, rollout
-from pireps_torch.training import Trainer, TrainingFailed
 from pireps_torch.tasks import LinearQuadraticTask, ObstacleTask, SwingUpTask, Task
+from pireps_torch.training import Trainer, TrainingFailed
 
 __version__ = "0.1.0"
 
 __all__ = [
     "PI2",
     "PIREPS",
-    "PIREPSModelBased",
     "Algorithm",
     "GaussianPolicy",
     "LinearGaussianPolicy",
@@ -40,6 +39,7 @@ __all__ = [
     "MLPPolicy",
     "MixturePolicy",
     "ObstacleTask",
+    "PIREPSModelBased",
     "Policy",
     "SwingUpTask",
     "Task",

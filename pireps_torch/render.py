@@ -56,7 +56,7 @@ def _draw_arm(ax, positions: np.ndarray, first: int, last: int, cmap) -> None:
     """The arm at states first … last of ``positions`` (T+1, n+1, 2), lighter earlier."""
     steps = range(first, last + 1)
     shades = np.linspace(0.25, 1.0, len(steps))
-    for shade, t in zip(shades, steps):
+    for shade, t in zip(shades, steps, strict=True):
         colour = cmap(shade)
         ax.plot(positions[t, :, 0], positions[t, :, 1], "-", color=colour, lw=1.6, zorder=2)
         ax.plot(positions[t, 1:, 0], positions[t, 1:, 1], "o", color=colour, ms=2.5, zorder=3)
@@ -113,7 +113,11 @@ def swing_up_figure(
         _draw_arm(ax, positions, first, last, cmap)
         _frame_axes(ax, reach, f"({chr(97 + k)}) time steps {first} to {last}")
     if title is None:
-        rms = float(task.balance_rms(states[:, None])[0]) if isinstance(task, HasBalanceError) else float("nan")
+        rms = (
+            float(task.balance_rms(states[:, None])[0])
+            if isinstance(task, HasBalanceError)
+            else float("nan")
+        )
         title = f"{n}-link swing-up, mean policy{' under noise' if noise else ''}: balance RMS {rms:.3f} rad"
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()

@@ -12,7 +12,9 @@ from pireps_torch.tasks.base import Task
 from pireps_torch.validation import check_count, check_generator
 
 
-def check_rollout_parts(task: object, policy: object, num_samples: object, generator: object) -> int:
+def check_rollout_parts(
+    task: object, policy: object, num_samples: object, generator: object
+) -> int:
     """The arguments of `rollout`/`evaluate` fit together: a task and a policy (in that
     order), N an integer >= 1, a generator on the task's device, a policy of the task's
     horizon, dimensions, dtype and device. Once per call, attributes only. Returns N.

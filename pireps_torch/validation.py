@@ -17,12 +17,22 @@ class ConfigError(ValueError):
 
 
 def check_positive(name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or value <= 0
+    ):
         raise ConfigError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 def check_non_negative(name: str, value: float) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or not math.isfinite(value)
+        or value < 0
+    ):
         raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
@@ -102,7 +112,9 @@ def check_count(name: str, value: object) -> int:
     """
     if isinstance(value, bool) or not isinstance(value, int):
         if torch.is_tensor(value) or not hasattr(value, "__index__") or isinstance(value, bool):
-            raise TypeError(f"{name} must be an integer >= 1, got {value!r} ({type(value).__name__})")
+            raise TypeError(
+                f"{name} must be an integer >= 1, got {value!r} ({type(value).__name__})"
+            )
         value = value.__index__()  # numpy integers
     if value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
@@ -117,15 +129,19 @@ def check_step(t: object, horizon: int) -> int:
         TypeError: not an integer. IndexError: out of range.
     """
     if type(t) is not int:
-        if isinstance(t, bool) or not hasattr(t, "__index__") or (
-            torch.is_tensor(t) and (t.ndim != 0 or t.is_floating_point())
+        if (
+            isinstance(t, bool)
+            or not hasattr(t, "__index__")
+            or (torch.is_tensor(t) and (t.ndim != 0 or t.is_floating_point()))
         ):
             raise TypeError(
                 f"t must be an integer step in 0 … {horizon - 1}, got {t!r} ({type(t).__name__})"
             )
         t = t.__index__()
     if not 0 <= t < horizon:
-        raise IndexError(f"t must be a step in 0 … {horizon - 1} (the policy's horizon is {horizon}), got {t}")
+        raise IndexError(
+            f"t must be a step in 0 … {horizon - 1} (the policy's horizon is {horizon}), got {t}"
+        )
     return t
 
 
@@ -157,7 +173,11 @@ def check_tensor(
             f"{name} is on {value.device} but {owner} is on {device}; move it with {name}.to({str(device)!r})"
         )
     if value.ndim < min_ndim or (last is not None and value.shape[-1] != last):
-        want = "(" + ", ".join(["…"] * max(min_ndim - 1, 1) + [str(last) if last is not None else "…"]) + ")"
+        want = (
+            "("
+            + ", ".join(["…"] * max(min_ndim - 1, 1) + [str(last) if last is not None else "…"])
+            + ")"
+        )
         raise ValueError(f"{name} must have shape {want}, got {tuple(value.shape)}")
     return value
 
@@ -166,7 +186,9 @@ def check_finite(name: str, value: torch.Tensor) -> None:
     """No NaN or Inf in ``value`` (one reduction), else a ValueError naming how many."""
     if not bool(torch.isfinite(value).all()):
         bad = int((~torch.isfinite(value)).sum())
-        raise ValueError(f"{name} holds {bad} NaN/Inf value(s) of {value.numel()}; it must be finite")
+        raise ValueError(
+            f"{name} holds {bad} NaN/Inf value(s) of {value.numel()}; it must be finite"
+        )
 
 
 def check_generator(generator: object, device: torch.device) -> None:
@@ -194,7 +216,8 @@ def protocol_members(protocol: type) -> list[str]:
             continue
         names |= set(inspect.get_annotations(base))
         names |= {
-            k for k, v in vars(base).items()
+            k
+            for k, v in vars(base).items()
             if not k.startswith("_") and (callable(v) or isinstance(v, property))
         }
     return sorted(names)

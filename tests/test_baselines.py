@@ -25,7 +25,6 @@ OPEN_LOOP = {"pi2_open_loop": "policy=linear_gaussian_open_loop"}
 SAMPLES = {"pireps_model_based": "algorithm.pireps.num_samples=60"}
 
 
-
 def test_pi2_weights_equal_the_range_scaled_formula_by_hand():
     # S = (0, 1, 3): max 3, range 3, scaled (S − 3)/3 = (−1, −2/3, 0); h = 10.
     values = torch.tensor([[0.0, 1.0, 3.0], [2.0, 2.0, 2.0]], dtype=torch.float64)
@@ -41,12 +40,16 @@ def test_pi2_weights_ignore_the_scale_and_offset_of_the_values():
 
 def test_pi2_uses_the_path_values_to_come():
     task = SwingUpTask(num_links=2)
-    policy = LinearGaussianPolicy(horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim)
+    policy = LinearGaussianPolicy(
+        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim
+    )
     traj = rollout(task, policy, 64, generator=torch.Generator().manual_seed(1))
     rewards, log_ratio = traj.rewards.to(torch.float64), traj.log_ratio.to(torch.float64)
     t = 40
     s_t = rewards[t + 1 :].sum(0) / task.temperature - log_ratio[t:].sum(0)  # A_t by its definition
-    torch.testing.assert_close(PI2(pi2_h=10.0).weights(traj, task.temperature)[t], pi2_weights(s_t, 10.0))
+    torch.testing.assert_close(
+        PI2(pi2_h=10.0).weights(traj, task.temperature)[t], pi2_weights(s_t, 10.0)
+    )
 
 
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
@@ -90,7 +93,9 @@ def test_pireps_update_is_the_shared_fit_of_its_weights():
     """PI-REPS's update = its dual weights + `weighted_ml_update`, as PI² = its weights + the same."""
     task = SwingUpTask(num_links=2)
     dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
-    traj = rollout(task, LinearGaussianPolicy(**dims), 200, generator=torch.Generator().manual_seed(2))
+    traj = rollout(
+        task, LinearGaussianPolicy(**dims), 200, generator=torch.Generator().manual_seed(2)
+    )
     algorithm = PIREPS(num_samples=200)
     result, _ = algorithm.weights(traj, task.temperature, algorithm.init_state())
     by_update, by_hand = LinearGaussianPolicy(**dims), LinearGaussianPolicy(**dims)

@@ -10,17 +10,16 @@ import torch
 from helpers import compose_config as _compose
 
 from pireps_torch.algorithms import PIREPS, pool_over_time
+from pireps_torch.cli import build
 from pireps_torch.gaussian import entropy_projection, gaussian_entropy
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask
-from pireps_torch.cli import build
 from pireps_torch.trainer import Trainer
 from pireps_torch.validation import ConfigError
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 F64 = torch.float64
-
 
 
 def _swing_up(num_samples=200, seed=0, **policy_kw):
@@ -95,7 +94,9 @@ def test_entropy_bound_leaves_the_mean_fit_and_an_inactive_bound_unchanged():
     task, _, traj, dims = _swing_up()
     plain, bounded, loose = (LinearGaussianPolicy(**dims) for _ in range(3))
     PIREPS(num_samples=200).update(task, plain, traj, PIREPS().init_state())
-    PIREPS(num_samples=200, entropy_loss_bound=0.05).update(task, bounded, traj, PIREPS().init_state())
+    PIREPS(num_samples=200, entropy_loss_bound=0.05).update(
+        task, bounded, traj, PIREPS().init_state()
+    )
     PIREPS(num_samples=200, entropy_loss_bound=1e6).update(task, loose, traj, PIREPS().init_state())
     assert torch.equal(plain.offset, bounded.offset) and torch.equal(plain.gain, bounded.gain)
     assert not torch.equal(plain.cov, bounded.cov)
@@ -121,9 +122,13 @@ def test_pool_over_time_by_hand():
     w = torch.ones(3, 1, dtype=F64)
     px, pu, pw = pool_over_time(x, u, w, 1)
     assert px.shape == (3, 3, 1) and pu.shape == (3, 3, 1) and pw.shape == (3, 3)
-    torch.testing.assert_close(px[:, :, 0], torch.tensor([[0.0, 0, 1], [0, 1, 2], [1, 2, 2]], dtype=F64))
+    torch.testing.assert_close(
+        px[:, :, 0], torch.tensor([[0.0, 0, 1], [0, 1, 2], [1, 2, 2]], dtype=F64)
+    )
     torch.testing.assert_close(pu, 10 * px)
-    expected = torch.tensor([[0, 2 / 3, 1 / 3], [1 / 4, 2 / 4, 1 / 4], [1 / 3, 2 / 3, 0]], dtype=F64)
+    expected = torch.tensor(
+        [[0, 2 / 3, 1 / 3], [1 / 4, 2 / 4, 1 / 4], [1 / 3, 2 / 3, 0]], dtype=F64
+    )
     torch.testing.assert_close(pw, expected)
 
 
@@ -142,7 +147,12 @@ def test_time_pooling_fits_a_shared_law_from_every_step():
     by_hand = LinearGaussianPolicy(horizon=1, state_dim=n, action_dim=m)
     kernel = torch.tensor([3.0, 2.0, 1.0], dtype=F64)  # step 0 pools steps 0, 1, 2
     w0 = (w[:3] * kernel[:, None]).reshape(1, -1)
-    by_hand.fit(x[:3].reshape(1, -1, n), u[:3].reshape(1, -1, m), w0 / w0.sum(), 0.001 * torch.eye(m, dtype=F64))
+    by_hand.fit(
+        x[:3].reshape(1, -1, n),
+        u[:3].reshape(1, -1, m),
+        w0 / w0.sum(),
+        0.001 * torch.eye(m, dtype=F64),
+    )
     torch.testing.assert_close(policy.gain[:1], by_hand.gain)
     torch.testing.assert_close(policy.offset[:1], by_hand.offset)
 
@@ -151,7 +161,9 @@ def test_time_pooling_zero_is_the_paper_update():
     task, _, traj, dims = _swing_up()
     a, b = LinearGaussianPolicy(**dims), LinearGaussianPolicy(**dims)
     PIREPS(num_samples=200).update(task, a, traj, PIREPS().init_state())
-    PIREPS(num_samples=200, time_pooling=0, entropy_loss_bound=None).update(task, b, traj, PIREPS().init_state())
+    PIREPS(num_samples=200, time_pooling=0, entropy_loss_bound=None).update(
+        task, b, traj, PIREPS().init_state()
+    )
     for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
         assert torch.equal(x, y)
 
@@ -199,7 +211,8 @@ def test_own_covariance_refuses_a_policy_without_means():
 @pytest.mark.parametrize(
     ("key", "value", "match"),
     [
-        ("entropy_loss_bound", -0.1, "entropy_loss_bound"), ("time_pooling", -1, "time_pooling"),
+        ("entropy_loss_bound", -0.1, "entropy_loss_bound"),
+        ("time_pooling", -1, "time_pooling"),
         ("pool_covariance", "no", "pool_covariance"),
     ],
 )
@@ -219,7 +232,8 @@ def test_beyond_config_composes_to_the_options():
 
 
 @pytest.mark.parametrize(
-    ("experiment", "option"), [("beyond_default", "pireps_pooled"), ("beyond_low_noise", "pireps_beyond")]
+    ("experiment", "option"),
+    [("beyond_default", "pireps_pooled"), ("beyond_low_noise", "pireps_beyond")],
 )
 def test_beyond_experiments_compose(experiment, option):
     swept = _compose(f"+experiment={experiment}", hydra=True).hydra.sweeper.params
@@ -229,7 +243,9 @@ def test_beyond_experiments_compose(experiment, option):
         parts = build(cfg)
         assert parts["algorithm"].num_samples == 800
         assert cfg.iterations == (400 if experiment == "beyond_default" else 300)
-        assert parts["task"].noise_std == (0.05 if experiment == "beyond_low_noise" else math.sqrt(0.5))
+        assert parts["task"].noise_std == (
+            0.05 if experiment == "beyond_low_noise" else math.sqrt(0.5)
+        )
         assert (parts["algorithm"].time_pooling > 0) == (algorithm == option)
 
 
@@ -239,8 +255,15 @@ def test_a_resumed_run_with_both_options_equals_the_uninterrupted_one(tmp_path):
 
     def run(iterations, out, resume_from=None):
         p = parts()
-        Trainer(**p, output_dir=out, iterations=iterations, eval_every=2, eval_samples=20,
-                checkpoint_every=1, resume_from=resume_from).run()
+        Trainer(
+            **p,
+            output_dir=out,
+            iterations=iterations,
+            eval_every=2,
+            eval_samples=20,
+            checkpoint_every=1,
+            resume_from=resume_from,
+        ).run()
         return p["policy"]
 
     straight = run(4, tmp_path / "straight")

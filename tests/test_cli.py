@@ -25,7 +25,6 @@ ALGORITHMS = sorted(p.stem for p in (CONF / "algorithm").glob("*.yaml"))
 POLICIES = sorted(p.stem for p in (CONF / "policy").glob("*.yaml"))
 
 
-
 @pytest.mark.parametrize("task", TASKS)
 def test_every_task_config_builds(task):
     parts = build(_compose(f"task={task}"))
@@ -117,14 +116,16 @@ def test_bad_values_are_named(override, message):
 def test_a_device_this_machine_lacks_is_refused():
     with pytest.raises(ConfigError, match="device='cuda' but no CUDA device is available here"):
         build(_compose("device=cuda"))
-    with pytest.raises(ConfigError, match="policy.device='cuda:1' but no CUDA device is available"):
+    with pytest.raises(ConfigError, match=r"policy\.device='cuda:1' but no CUDA device is available"):
         build(_compose("policy.device=cuda:1"))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_a_cuda_index_past_the_last_device_is_refused():
     count = torch.cuda.device_count()
-    with pytest.raises(ConfigError, match=f"device='cuda:{count}' but this machine has {count} CUDA device"):
+    with pytest.raises(
+        ConfigError, match=f"device='cuda:{count}' but this machine has {count} CUDA device"
+    ):
         build(_compose(f"device=cuda:{count}"))
 
 
@@ -141,7 +142,10 @@ def test_bad_value_stops_the_run_with_exit_code_2_writing_nothing(tmp_path):
     (run_dir / "notes.txt").write_text("mine")
     result = _run(run_dir, "algorithm.kl_bound=-1")
     assert result.returncode == 2
-    assert "invalid configuration: algorithm.kl_bound must be a finite number > 0, got -1" in result.stderr
+    assert (
+        "invalid configuration: algorithm.kl_bound must be a finite number > 0, got -1"
+        in result.stderr
+    )
     assert sorted(p.name for p in run_dir.iterdir()) == ["notes.txt"]
     assert (run_dir / "notes.txt").read_text() == "mine"
 
@@ -155,8 +159,15 @@ def test_unknown_task_is_refused_with_the_options(tmp_path):
 
 def test_smoke_run_writes_tensorboard_metrics_and_checkpoint(tmp_path):
     result = _run(
-        tmp_path, "iterations=3", "eval_every=2", "eval_samples=64", "algorithm.num_samples=64",
-        "task.horizon=20", "task.reward_steps=5", "progress=false", "seed=3",
+        tmp_path,
+        "iterations=3",
+        "eval_every=2",
+        "eval_samples=64",
+        "algorithm.num_samples=64",
+        "task.horizon=20",
+        "task.reward_steps=5",
+        "progress=false",
+        "seed=3",
     )
     assert result.returncode == 0, result.stderr
     assert f"tensorboard --logdir {tmp_path / 'tb'}" in result.stdout
@@ -166,9 +177,19 @@ def test_smoke_run_writes_tensorboard_metrics_and_checkpoint(tmp_path):
     tags = set(events.Tags()["scalars"])
     assert "eval/swing_up" in events.Tags()["images"]  # the final policy drawn as in Fig. 2
     expected = {
-        "train/return", "train/pi_objective", "eval/return", "eval/pi_objective",
-        "eval/balance_error", "eval/success_rate", "dual/kl_mean", "dual/eta_mean",
-        "dual/ess_mean", "dual/fallbacks", "time/rollout", "time/dual", "time/fit",
+        "train/return",
+        "train/pi_objective",
+        "eval/return",
+        "eval/pi_objective",
+        "eval/balance_error",
+        "eval/success_rate",
+        "dual/kl_mean",
+        "dual/eta_mean",
+        "dual/ess_mean",
+        "dual/fallbacks",
+        "time/rollout",
+        "time/dual",
+        "time/fit",
         "policy/exploration_std",
     }
     assert expected <= tags

@@ -79,7 +79,8 @@ def spong_double_pendulum(q, qd, tau):
         ODD[key][:2] for key in ("link_lengths", "link_masses", "inertias", "friction")
     )
     lc1, lc2 = (
-        fraction * length for fraction, length in zip(ODD["com_fractions"], ODD["link_lengths"][:2], strict=False)
+        fraction * length
+        for fraction, length in zip(ODD["com_fractions"], ODD["link_lengths"][:2], strict=False)
     )
     q1, q2 = q
     qd1, qd2 = qd
@@ -103,7 +104,8 @@ def test_double_link_matches_spong_closed_form():
     q, qd = x[:, :2], x[:, 2:]
     tau = torch.randn(16, 2, generator=generator(1), dtype=torch.float64) * 3
     reference = [
-        spong_double_pendulum(*map(torch.Tensor.tolist, state)) for state in zip(q, qd, tau, strict=True)
+        spong_double_pendulum(*map(torch.Tensor.tolist, state))
+        for state in zip(q, qd, tau, strict=True)
     ]
     for got, expected in zip(
         (system.mass_matrix(q), system.bias(q, qd), system.forward_dynamics(q, qd, tau)),

@@ -14,6 +14,7 @@ from pireps_torch.algorithms import PIREPS
 from pireps_torch.algorithms.model_based import PIREPSModelBased
 from pireps_torch.algorithms.models import EnsembleModelLearner, LinearModelLearner
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
+from pireps_torch.cli import build, make_trainer
 from pireps_torch.dynamics import fit_linear_models
 from pireps_torch.dynamics.ensemble import (
     EnsembleDynamics,
@@ -24,7 +25,6 @@ from pireps_torch.dynamics.ensemble import (
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask, double_integrator
-from pireps_torch.cli import build, make_trainer
 from pireps_torch.validation import ConfigError
 
 

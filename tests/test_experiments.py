@@ -16,10 +16,10 @@ from helpers import compose_config as _compose
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from omegaconf import OmegaConf
 
+from pireps_torch.cli import build
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.render import figure_to_rgb, swing_up_figure, swing_up_image
 from pireps_torch.tasks import SwingUpTask
-from pireps_torch.cli import build
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENTS = sorted(p.stem for p in (ROOT / "conf" / "experiment").glob("fig*.yaml"))

@@ -310,9 +310,7 @@ def test_a_device_this_machine_lacks_is_refused_by_name(device):
     "dtype", [torch.float16, torch.bfloat16, torch.int64, "float16", "double", None]
 )
 def test_a_dtype_the_library_does_not_compute_in_is_refused(dtype):
-    message = (
-        r"dtype must be one of \['float32', 'float64'\], got"
-    )
+    message = r"dtype must be one of \['float32', 'float64'\], got"
     for build in (
         lambda: pt.SwingUpTask(dtype=dtype),
         lambda: double_integrator(dtype=dtype),
@@ -337,7 +335,9 @@ def test_task_calls_refuse_states_of_another_shape_or_dtype(task):
         task.reward(torch.zeros(3, 2, **kw))  # used to zero the first sample's reward silently
     with pytest.raises(TypeError, match=r"states is torch.float32 but the task is torch.float64"):
         task.reward(torch.zeros(T + 1, 3, 2))
-    with pytest.raises(TypeError, match=r"trajectories.states must be a torch.Tensor, got NoneType"):
+    with pytest.raises(
+        TypeError, match=r"trajectories.states must be a torch.Tensor, got NoneType"
+    ):
         task.metrics(torch.zeros(T + 1, 3, 2, **kw))
 
 

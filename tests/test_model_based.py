@@ -13,13 +13,13 @@ from pireps_torch.algorithms import PIREPS, PIREPSState
 from pireps_torch.algorithms.model_based import VIRTUAL_SEED_STRIDE, PIREPSModelBased, VirtualTask
 from pireps_torch.algorithms.models import EnsembleModelLearner, LinearModelLearner, ModelLearner
 from pireps_torch.checkpoint import load_checkpoint, state_from_plain, state_to_plain
+from pireps_torch.cli import build, make_trainer
 from pireps_torch.dynamics import LearnedLinearDynamics, LinearModels, fit_linear_models
 from pireps_torch.dynamics.learned import time_kernel
 from pireps_torch.gaussian import gaussian_entropy
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask, Task, double_integrator
-from pireps_torch.cli import build, make_trainer
 from pireps_torch.validation import ConfigError
 
 T, N_STATE, N_ACTION = 6, 3, 2

@@ -12,18 +12,26 @@ import torch
 from hydra import compose, initialize_config_module
 
 from pireps_torch.checkpoint import load_policy, save_checkpoint
-from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy, Policy
 from pireps_torch.cli import build
+from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy, Policy
 
 F64 = torch.float64
 T, n, m = 3, 2, 2
 NOISE = torch.diag(torch.tensor([0.05, 0.08], dtype=F64))
 
 FAMILIES = {
-    "linear_gaussian": lambda **kw: LinearGaussianPolicy(horizon=T, state_dim=n, action_dim=m, **kw),
-    "mlp": lambda **kw: MLPPolicy(horizon=T, state_dim=n, action_dim=m,
-                                  **{"hidden_sizes": [16, 16], "epochs": 20, "batch_size": 1024, **kw}),
-    "mixture": lambda **kw: MixturePolicy(horizon=T, state_dim=n, action_dim=m, num_components=2, **kw),
+    "linear_gaussian": lambda **kw: LinearGaussianPolicy(
+        horizon=T, state_dim=n, action_dim=m, **kw
+    ),
+    "mlp": lambda **kw: MLPPolicy(
+        horizon=T,
+        state_dim=n,
+        action_dim=m,
+        **{"hidden_sizes": [16, 16], "epochs": 20, "batch_size": 1024, **kw},
+    ),
+    "mixture": lambda **kw: MixturePolicy(
+        horizon=T, state_dim=n, action_dim=m, num_components=2, **kw
+    ),
 }
 
 
@@ -46,7 +54,9 @@ def test_is_a_policy_with_batched_shapes(family):
     x, u, w = _random_data()
     policy.fit(x, u, w, NOISE)
     assert policy.log_prob(x, u, NOISE).shape == (T, 400)
-    assert policy.log_prob(x[:, :6].reshape(T, 2, 3, n), u[:, :6].reshape(T, 2, 3, m), NOISE).shape == (T, 2, 3)
+    assert policy.log_prob(
+        x[:, :6].reshape(T, 2, 3, n), u[:, :6].reshape(T, 2, 3, m), NOISE
+    ).shape == (T, 2, 3)
     g = torch.Generator().manual_seed(0)
     assert policy.sample(1, x[1], g).shape == (400, m)
     assert policy.act(2, x[2, :5]).shape == (5, m)
@@ -99,16 +109,29 @@ def _mlp_data(N=2000, seed=0):
     g = torch.Generator().manual_seed(seed)
     x = torch.rand(T, N, n, generator=g, dtype=F64) * 4 - 2
     tau = torch.arange(T, dtype=F64)[:, None, None] / (T - 1)
-    mu = torch.cat([torch.sin(x[..., :1]) * (1 + tau[..., 0:1]), 0.5 * x[..., 1:] ** 2 - tau[..., 0:1]], -1)
+    mu = torch.cat(
+        [torch.sin(x[..., :1]) * (1 + tau[..., 0:1]), 0.5 * x[..., 1:] ** 2 - tau[..., 0:1]], -1
+    )
     policy_cov = torch.tensor([[0.09, 0.02], [0.02, 0.04]], dtype=F64)
-    u = mu + torch.randn(T, N, m, generator=g, dtype=F64) @ torch.linalg.cholesky(policy_cov + NOISE).T
+    u = (
+        mu
+        + torch.randn(T, N, m, generator=g, dtype=F64) @ torch.linalg.cholesky(policy_cov + NOISE).T
+    )
     return x, u, mu, policy_cov
 
 
 def test_mlp_fit_recovers_a_nonlinear_time_varying_policy():
     x, u, mu, policy_cov = _mlp_data()
-    policy = MLPPolicy(horizon=T, state_dim=n, action_dim=m, hidden_sizes=[16, 16], epochs=100,
-                       batch_size=2000, learning_rate=1e-2, seed=0)
+    policy = MLPPolicy(
+        horizon=T,
+        state_dim=n,
+        action_dim=m,
+        hidden_sizes=[16, 16],
+        epochs=100,
+        batch_size=2000,
+        learning_rate=1e-2,
+        seed=0,
+    )
     policy.fit(x, u, _uniform((T, x.shape[1])), NOISE)
     error = (policy.means(x) - mu).pow(2).mean().sqrt()
     assert error < 0.08, error  # the data's own noise std is ≈ 0.35, the mean's range ≈ 4
@@ -124,7 +147,9 @@ def test_mlp_integer_weights_equal_repeated_samples():
     weighted.fit(x, u, (counts / counts.sum()).to(F64).expand(T, -1), NOISE)
     xr, ur = x.repeat_interleave(counts, dim=1), u.repeat_interleave(counts, dim=1)
     repeated.fit(xr, ur, _uniform(xr.shape[:2]), NOISE)
-    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values(), strict=True):
+    for (name, a), b in zip(
+        weighted.state_dict().items(), repeated.state_dict().values(), strict=True
+    ):
         assert torch.allclose(a.to(F64), b.to(F64), atol=1e-9), name
 
 
@@ -165,11 +190,21 @@ def _mixture_data(N=4000, seed=0):
     x = torch.randn(T, N, n, generator=g, dtype=F64) * 0.5
     x[..., 0] += torch.where(right, 2.0, -2.0).to(F64)
     offset = torch.tensor([[1.0, 0.0], [-2.0, 1.0]], dtype=F64)  # (K, m)
-    gain = torch.tensor([[[0.5, 0.0], [0.0, -1.0]], [[-1.0, 0.3], [0.2, 0.0]]], dtype=F64)  # (K, m, n)
-    policy_cov = torch.stack([0.04 * torch.eye(m, dtype=F64), torch.tensor([[0.09, 0.03], [0.03, 0.05]], dtype=F64)])
+    gain = torch.tensor(
+        [[[0.5, 0.0], [0.0, -1.0]], [[-1.0, 0.3], [0.2, 0.0]]], dtype=F64
+    )  # (K, m, n)
+    policy_cov = torch.stack(
+        [0.04 * torch.eye(m, dtype=F64), torch.tensor([[0.09, 0.03], [0.03, 0.05]], dtype=F64)]
+    )
     k = right.long()
     mean = offset[k] + (gain[k] @ x[..., None])[..., 0]
-    u = mean + (torch.linalg.cholesky(policy_cov + NOISE)[k] @ torch.randn(T, N, m, 1, generator=g, dtype=F64))[..., 0]
+    u = (
+        mean
+        + (
+            torch.linalg.cholesky(policy_cov + NOISE)[k]
+            @ torch.randn(T, N, m, 1, generator=g, dtype=F64)
+        )[..., 0]
+    )
     return x, u, offset, gain, policy_cov, torch.tensor([0.6, 0.4], dtype=F64)
 
 
@@ -179,8 +214,10 @@ def test_mixture_fit_recovers_known_experts():
     policy.fit(x, u, _uniform((T, x.shape[1])), NOISE)
     # Components are identified up to order: sort them by their gate's state mean.
     order = policy.state_mean[..., 0].argsort(dim=1)  # (T, K): left cluster first
+
     def take(buf):
         return buf.gather(1, order.reshape(T, 2, *([1] * (buf.ndim - 2))).expand_as(buf))
+
     assert torch.allclose(take(policy.offset), offset.expand(T, -1, -1), atol=0.08)
     assert torch.allclose(take(policy.gain), gain.expand(T, -1, -1, -1), atol=0.04)
     assert torch.allclose(take(policy.cov), policy_cov.expand(T, -1, -1, -1), atol=0.015)
@@ -212,14 +249,22 @@ def test_mixture_integer_weights_equal_repeated_samples():
     weighted.fit(x, u, (counts / counts.sum()).to(F64).expand(T, -1), NOISE)
     xr, ur = x.repeat_interleave(counts, dim=1), u.repeat_interleave(counts, dim=1)
     repeated.fit(xr, ur, _uniform(xr.shape[:2]), NOISE)
-    for (name, a), b in zip(weighted.state_dict().items(), repeated.state_dict().values(), strict=True):
+    for (name, a), b in zip(
+        weighted.state_dict().items(), repeated.state_dict().values(), strict=True
+    ):
         assert torch.allclose(a, b, atol=1e-9), name
 
 
 def test_mixture_sample_picks_experts_by_their_gates():
     x, u, *_ = _mixture_data(seed=4)
-    policy = MixturePolicy(horizon=T, state_dim=n, action_dim=m, num_components=2, min_std=1e-3,
-                           deterministic_action="expert")
+    policy = MixturePolicy(
+        horizon=T,
+        state_dim=n,
+        action_dim=m,
+        num_components=2,
+        min_std=1e-3,
+        deterministic_action="expert",
+    )
     policy.fit(x, u, _uniform((T, x.shape[1])), NOISE)
     state = torch.tensor([[0.0, 0.0]], dtype=F64).expand(200000, n)  # between the clusters
     gates = policy.gates(0, state[:1])[0]
@@ -248,8 +293,10 @@ def test_mixture_dead_components_are_reseeded():
 # ------------------------------------------------------------------ configs
 
 
-@pytest.mark.parametrize(("name", "cls"), [("linear_gaussian", LinearGaussianPolicy), ("mlp", MLPPolicy),
-                                           ("mixture", MixturePolicy)])
+@pytest.mark.parametrize(
+    ("name", "cls"),
+    [("linear_gaussian", LinearGaussianPolicy), ("mlp", MLPPolicy), ("mixture", MixturePolicy)],
+)
 def test_policy_configs_build_and_rebuild_from_plain_kwargs(name, cls, tmp_path):
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"policy={name}", "seed=4"])

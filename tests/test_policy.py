@@ -67,7 +67,9 @@ def test_integer_weights_equal_repeated_samples():
     w = (counts / counts.sum()).to(torch.float64).expand(T, -1)
     weighted.fit(x, u_total, w, noise_cov)
     xr, ur = x.repeat_interleave(counts, dim=1), u_total.repeat_interleave(counts, dim=1)
-    repeated.fit(xr, ur, torch.full(xr.shape[:2], 1.0 / xr.shape[1], dtype=torch.float64), noise_cov)
+    repeated.fit(
+        xr, ur, torch.full(xr.shape[:2], 1.0 / xr.shape[1], dtype=torch.float64), noise_cov
+    )
     for name in ("offset", "gain", "cov"):
         assert torch.allclose(getattr(weighted, name), getattr(repeated, name), atol=1e-9)
 
@@ -90,14 +92,18 @@ def test_log_prob_is_the_density_of_the_total_control():
     policy.cov.copy_(policy_cov)
     mean = offset[:, None] + x[:, :10] @ gain.transpose(-1, -2)
     ref = torch.distributions.MultivariateNormal(mean, (policy_cov + noise_cov)[:, None])
-    assert torch.allclose(policy.log_prob(x[:, :10], u_total[:, :10], noise_cov), ref.log_prob(u_total[:, :10]))
+    assert torch.allclose(
+        policy.log_prob(x[:, :10], u_total[:, :10], noise_cov), ref.log_prob(u_total[:, :10])
+    )
 
 
 def test_sample_has_the_exploration_covariance():
     _, _, policy_cov, _, _x, _ = _data(5)
     policy = _policy()
     policy.cov.copy_(policy_cov)
-    u = policy.sample(1, torch.zeros(200000, n, dtype=torch.float64), torch.Generator().manual_seed(0))
+    u = policy.sample(
+        1, torch.zeros(200000, n, dtype=torch.float64), torch.Generator().manual_seed(0)
+    )
     assert torch.allclose(torch.cov(u.T), policy_cov[1], atol=0.05)
 
 

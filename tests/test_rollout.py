@@ -34,7 +34,9 @@ def test_states_follow_the_dynamics_and_rewards_the_task():
     task, policy = _setup()
     traj = rollout(task, policy, 20, generator=torch.Generator().manual_seed(2))
     for t in range(task.horizon):
-        assert torch.allclose(traj.states[t + 1], task.dynamics.step(t, traj.states[t], traj.controls[t]))
+        assert torch.allclose(
+            traj.states[t + 1], task.dynamics.step(t, traj.states[t], traj.controls[t])
+        )
     q = traj.states[..., :2]
     expected = -1e4 * (q**2).sum(-1)
     expected[:-5] = 0
@@ -47,8 +49,13 @@ def test_log_ratio_matches_independent_densities():
     var_noise = task.noise_std**2 / task.dynamics.dt
     for t in (0, 7):
         mean = policy.mean(t, traj.states[t])
-        total = torch.distributions.MultivariateNormal(mean, policy.cov[t] + var_noise * torch.eye(2, dtype=torch.float64))
-        uc = torch.distributions.Normal(torch.tensor(0.0, dtype=torch.float64), torch.tensor(math.sqrt(var_noise), dtype=torch.float64))
+        total = torch.distributions.MultivariateNormal(
+            mean, policy.cov[t] + var_noise * torch.eye(2, dtype=torch.float64)
+        )
+        uc = torch.distributions.Normal(
+            torch.tensor(0.0, dtype=torch.float64),
+            torch.tensor(math.sqrt(var_noise), dtype=torch.float64),
+        )
         ref = total.log_prob(traj.controls[t]) - uc.log_prob(traj.controls[t]).sum(-1)
         assert torch.allclose(traj.log_ratio[t], ref)
 
@@ -57,7 +64,9 @@ def test_deterministic_log_ratio_is_the_quadratic_control_cost_in_expectation():
     """For π̃ = N(μ, Σ_ε): E[log π̃ − log p_uc] = ½ μᵀ Σ_ε⁻¹ μ, per step."""
     task, policy = _setup()
     policy.offset.fill_(1.5)
-    traj = rollout(task, policy, 4000, generator=torch.Generator().manual_seed(4), deterministic=True)
+    traj = rollout(
+        task, policy, 4000, generator=torch.Generator().manual_seed(4), deterministic=True
+    )
     assert torch.equal(traj.commands[0], policy.mean(0, traj.states[0]))
     var_noise = task.noise_std**2 / task.dynamics.dt
     cost = 0.5 * (traj.commands**2).sum(-1) / var_noise
@@ -93,10 +102,22 @@ def test_evaluation_figures():
 
 def test_without_control_noise_the_mean_policy_is_stepped_by_hand():
     task, policy = _setup(clip_command=True)
-    policy.offset.copy_(20 * torch.randn(policy.offset.shape, generator=torch.Generator().manual_seed(3),
-                                         dtype=policy.offset.dtype))  # saturates, so the clip matters
-    traj = rollout(task, policy, 3, generator=torch.Generator().manual_seed(1), deterministic=True,
-                   control_noise=False)
+    policy.offset.copy_(
+        20
+        * torch.randn(
+            policy.offset.shape,
+            generator=torch.Generator().manual_seed(3),
+            dtype=policy.offset.dtype,
+        )
+    )  # saturates, so the clip matters
+    traj = rollout(
+        task,
+        policy,
+        3,
+        generator=torch.Generator().manual_seed(1),
+        deterministic=True,
+        control_noise=False,
+    )
     assert torch.equal(traj.noise, torch.zeros_like(traj.noise))
     assert torch.equal(traj.controls, traj.commands)
     x = task.initial_state(3, torch.Generator().manual_seed(1))

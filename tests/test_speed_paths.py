@@ -86,7 +86,9 @@ def test_large_batches_take_the_column_path_and_agree():
     system = chain(4, torque_limit=20.0)
     x, tau = states(nlink._COLUMNS_MIN_BATCH, 4, seed=20)
     whole = system.step(0, x, tau)  # column form
-    parts = torch.cat([system.step(0, xs, us) for xs, us in zip(x.split(1000), tau.split(1000), strict=True)])
+    parts = torch.cat(
+        [system.step(0, xs, us) for xs, us in zip(x.split(1000), tau.split(1000), strict=True)]
+    )
     torch.testing.assert_close(whole, parts, rtol=1e-12, atol=1e-11)
 
 
@@ -116,7 +118,9 @@ def test_compile_failure_falls_back_to_eager_and_says_so(monkeypatch, caplog, fr
 def test_single_states_and_gradients_stay_eager(monkeypatch, fresh_compile_state):
     """Batches of one and steps that need gradients never reach the compiled function."""
     calls = []
-    monkeypatch.setattr(fused.CompiledAdvance, "call", classmethod(lambda cls, *a, **k: calls.append(1)))
+    monkeypatch.setattr(
+        fused.CompiledAdvance, "call", classmethod(lambda cls, *a, **k: calls.append(1))
+    )
     system = chain(2, compile=True)
     x, tau = states(4, 2, seed=31)
     system.step(0, x[0], tau[0])
@@ -172,7 +176,9 @@ def test_log_density_gradients_equal_the_multivariate_normal(m):
     grads = []
     for fn in (
         lambda r, L: log_density(r, L),
-        lambda r, L: torch.distributions.MultivariateNormal(torch.zeros(m, dtype=r.dtype), scale_tril=L).log_prob(r),
+        lambda r, L: torch.distributions.MultivariateNormal(
+            torch.zeros(m, dtype=r.dtype), scale_tril=L
+        ).log_prob(r),
     ):
         r, L = residual.clone().requires_grad_(), tril.clone().requires_grad_()
         fn(r, L).sum().backward()

@@ -18,9 +18,9 @@ from hydra.types import RunMode
 from pireps_torch.algorithms import PIREPS
 from pireps_torch.api import train
 from pireps_torch.checkpoint import load_checkpoint, load_policy
+from pireps_torch.cli import _sweep_jobs
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.tasks.linear_quadratic import double_integrator
-from pireps_torch.cli import _sweep_jobs
 from pireps_torch.training import Callback, Trainer
 
 SELF_DESCRIBING = hasattr(LinearGaussianPolicy, "constructor_arguments")

@@ -81,7 +81,9 @@ class PI2(AlgorithmDefaults):
         open_loop: require an open-loop policy (``feedback`` false, K_t ≡ 0).
     """
 
-    def __init__(self, *, num_samples: int = 800, pi2_h: float = 10.0, open_loop: bool = False) -> None:
+    def __init__(
+        self, *, num_samples: int = 800, pi2_h: float = 10.0, open_loop: bool = False
+    ) -> None:
         check_int_at_least("num_samples", num_samples, 2)
         check_positive("pi2_h", pi2_h)
         self.num_samples, self.pi2_h, self.open_loop = num_samples, float(pi2_h), bool(open_loop)

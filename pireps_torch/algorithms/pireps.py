@@ -136,7 +136,9 @@ class PIREPS(AlgorithmDefaults):
             ConfigError: naming the option and what the policy lacks.
         """
         if self.entropy_loss_bound is not None:
-            require_capability(policy, HasExplorationCovariance, option="algorithm.entropy_loss_bound")
+            require_capability(
+                policy, HasExplorationCovariance, option="algorithm.entropy_loss_bound"
+            )
         if self.time_pooling > 0 and not self.pool_covariance:
             for capability in (HasExplorationCovariance, HasStepMeans):
                 require_capability(policy, capability, option="algorithm.pool_covariance=false")
@@ -151,17 +153,25 @@ class PIREPS(AlgorithmDefaults):
             values, states = values[:1], states[:1]
         features = state_features(states) if self.use_features else None
         solution = solve_dual(
-            values, features, kl_bound=self.kl_bound, solver=self.dual_solver,
-            max_iterations=self.dual_max_iterations, tolerance=self.dual_tolerance,
-            check_tolerance=self.dual_check_tolerance, overwrite_features=True,  # our own copy
+            values,
+            features,
+            kl_bound=self.kl_bound,
+            solver=self.dual_solver,
+            max_iterations=self.dual_max_iterations,
+            tolerance=self.dual_tolerance,
+            check_tolerance=self.dual_check_tolerance,
+            overwrite_features=True,  # our own copy
         )
         weights = solution.weights.expand(trajectories.horizon, -1)
         fallbacks = int(solution.fallback.sum())
         ess = solution.effective_sample_size
         metrics = {
             "dual/kl_mean": float(solution.kl.mean()),
-            "dual/kl_error_max": float((solution.kl - self.kl_bound).abs()[solution.bound_active].max())
-            if solution.bound_active.any() else 0.0,
+            "dual/kl_error_max": float(
+                (solution.kl - self.kl_bound).abs()[solution.bound_active].max()
+            )
+            if solution.bound_active.any()
+            else 0.0,
             "dual/feature_error_max": float(solution.feature_error.max()),
             "dual/eta_mean": float(solution.eta.mean()),
             "dual/ess_mean": float(ess.mean()),
@@ -190,7 +200,11 @@ class PIREPS(AlgorithmDefaults):
         if self.entropy_loss_bound is not None:
             previous_cov = policy.cov.clone()
         fit_metrics = weighted_ml_update(
-            task, policy, trajectories, result.weights, time_pooling=self.time_pooling,
+            task,
+            policy,
+            trajectories,
+            result.weights,
+            time_pooling=self.time_pooling,
             pool_covariance=self.pool_covariance,
         )
         if previous_cov is not None:
@@ -256,7 +270,10 @@ def pool_over_time(
 
 @torch.no_grad()
 def own_step_covariance(
-    policy: Policy, x: torch.Tensor, u_total: torch.Tensor, weights: torch.Tensor,
+    policy: Policy,
+    x: torch.Tensor,
+    u_total: torch.Tensor,
+    weights: torch.Tensor,
     noise_cov: torch.Tensor,
 ) -> dict[str, float]:
     """Refit each step's exploration covariance from its own samples, in place:
@@ -273,8 +290,13 @@ def own_step_covariance(
 
 
 def weighted_ml_update(
-    task: Task, policy: Policy, trajectories: Trajectories, weights: torch.Tensor,
-    *, time_pooling: int = 0, pool_covariance: bool = True,
+    task: Task,
+    policy: Policy,
+    trajectories: Trajectories,
+    weights: torch.Tensor,
+    *,
+    time_pooling: int = 0,
+    pool_covariance: bool = True,
 ) -> dict[str, float]:
     """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (docs/algorithm.md §2 step 5).
 

@@ -41,7 +41,9 @@ class ChainCoefficients(NamedTuple):
 
 
 def two_link_accel(
-    q: Sequence[torch.Tensor], qd: Sequence[torch.Tensor], tau: Sequence[torch.Tensor],
+    q: Sequence[torch.Tensor],
+    qd: Sequence[torch.Tensor],
+    tau: Sequence[torch.Tensor],
     c: ChainCoefficients,
 ) -> Columns:
     """q̈ of the double link with the 2×2 system in absolute angles solved in closed form.
@@ -72,7 +74,9 @@ def two_link_accel(
 
 
 def chain_accel(
-    q: Sequence[torch.Tensor], qd: Sequence[torch.Tensor], tau: Sequence[torch.Tensor],
+    q: Sequence[torch.Tensor],
+    qd: Sequence[torch.Tensor],
+    tau: Sequence[torch.Tensor],
     c: ChainCoefficients,
 ) -> Columns:
     """q̈ of the n-link chain: M_abs θ̈ = L⁻ᵀ(τ − f q̇) − h_abs by an unrolled Cholesky solve.
@@ -244,6 +248,7 @@ class CompiledAdvance:
             log.warning(
                 "torch.compile of the n-link substep loop failed (%s: %s); "
                 "falling back to eager execution",
-                type(error).__name__, str(error).splitlines()[0] if str(error) else "",
+                type(error).__name__,
+                str(error).splitlines()[0] if str(error) else "",
             )
             return None

@@ -217,7 +217,6 @@ def require_capability(policy: object, capability: type, *, option: str) -> None
         )
 
 
-
 def fit_generator(seed: int, fit_index: int, device: torch.device | str = "cpu") -> torch.Generator:
     """The generator of one fit: a pure function of the policy's seed and its fit count.
 

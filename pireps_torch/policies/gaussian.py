@@ -189,8 +189,11 @@ class GaussianPolicy(SelfDescribing, nn.Module):
                     f"{name}.to({str(device)!r})"
                 )
         if (
-            x.ndim != 3 or x.shape[0] != self.horizon or x.shape[-1] != self.state_dim
-            or u_total.shape != (*x.shape[:2], self.action_dim) or weights.shape != x.shape[:2]
+            x.ndim != 3
+            or x.shape[0] != self.horizon
+            or x.shape[-1] != self.state_dim
+            or u_total.shape != (*x.shape[:2], self.action_dim)
+            or weights.shape != x.shape[:2]
         ):
             raise ValueError(
                 f"fit expects x, u_total, weights of shapes {shapes}, got {tuple(x.shape)}, "

@@ -43,8 +43,13 @@ class LinearGaussianPolicy(GaussianPolicy):
         device: str | torch.device = "cpu",
     ) -> None:
         super().__init__(
-            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
-            min_std=min_std, dtype=dtype, device=device,
+            horizon=horizon,
+            state_dim=state_dim,
+            action_dim=action_dim,
+            init_std=init_std,
+            min_std=min_std,
+            dtype=dtype,
+            device=device,
         )
         check_non_negative("ridge", ridge)
         self.ridge, self.feedback = float(ridge), bool(feedback)
@@ -71,7 +76,10 @@ class LinearGaussianPolicy(GaussianPolicy):
         self._check_all_steps(x, u_total, noise_cov)
         scale_tril = torch.linalg.cholesky(self.cov + noise_cov)
         shape = x.shape
-        flat_x, flat_u = x.reshape(shape[0], -1, shape[-1]), u_total.reshape(shape[0], -1, self.action_dim)
+        flat_x, flat_u = (
+            x.reshape(shape[0], -1, shape[-1]),
+            u_total.reshape(shape[0], -1, self.action_dim),
+        )
         # ũ − (k_t + K_t x) in one batched multiply-add over t
         residual = (flat_u - self.offset[:, None, :]).baddbmm_(flat_x, self.gain.mT, alpha=-1.0)
         return log_density(residual.reshape(u_total.shape), scale_tril)

@@ -93,18 +93,30 @@ class MixturePolicy(GaussianPolicy):
         for name, value in (("num_components", num_components), ("em_iterations", em_iterations)):
             check_positive_int(name, value)
         super().__init__(
-            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
-            min_std=min_std, dtype=dtype, device=device, cov_shape=(horizon, num_components),
+            horizon=horizon,
+            state_dim=state_dim,
+            action_dim=action_dim,
+            init_std=init_std,
+            min_std=min_std,
+            dtype=dtype,
+            device=device,
+            cov_shape=(horizon, num_components),
         )
         check_non_negative("ridge", ridge)
         check_non_negative("min_component_weight", min_component_weight)
         if min_component_weight * num_components >= 1:
-            raise ValueError(f"min_component_weight must be < 1/num_components, got {min_component_weight}")
+            raise ValueError(
+                f"min_component_weight must be < 1/num_components, got {min_component_weight}"
+            )
         check_choice("deterministic_action", deterministic_action, DETERMINISTIC_ACTIONS)
         check_int_at_least("seed", seed, 0)
         self.num_components, self.em_iterations = num_components, em_iterations
         self.ridge, self.min_component_weight = float(ridge), float(min_component_weight)
-        self.deterministic_action, self.warm_start, self.seed = deterministic_action, bool(warm_start), seed
+        self.deterministic_action, self.warm_start, self.seed = (
+            deterministic_action,
+            bool(warm_start),
+            seed,
+        )
         kw = self._kw
         T, K, n, m = horizon, num_components, state_dim, action_dim
         self.register_buffer("offset", torch.zeros(T, K, m, **kw))
@@ -160,7 +172,9 @@ class MixturePolicy(GaussianPolicy):
         gates = self._log_gates(flat, steps)[0].exp().T  # (M, K)
         k = torch.multinomial(gates, 1, generator=generator)[:, 0]  # (M,)
         index = torch.arange(k.shape[0], device=x.device)
-        xi = standard_normal((*k.shape, self.action_dim), generator=generator, dtype=x.dtype, device=x.device)
+        xi = standard_normal(
+            (*k.shape, self.action_dim), generator=generator, dtype=x.dtype, device=x.device
+        )
         tril = torch.linalg.cholesky(self.cov[t])[k]  # (M, m, m)
         u = experts[k, index] + (tril @ xi[..., None])[..., 0]
         return u.reshape((*x.shape[:-1], self.action_dim))
@@ -173,13 +187,19 @@ class MixturePolicy(GaussianPolicy):
         T = x.shape[0]
         flat_x = x.reshape(T, -1, self.state_dim)
         flat_u = u_total.reshape(T, -1, self.action_dim)
-        log_joint = self._log_gates(flat_x, slice(None)) + self._log_experts(flat_x, flat_u, noise_cov)
+        log_joint = self._log_gates(flat_x, slice(None)) + self._log_experts(
+            flat_x, flat_u, noise_cov
+        )
         return torch.logsumexp(log_joint, dim=1).reshape(x.shape[:-1])
 
-    def _log_experts(self, x: torch.Tensor, u: torch.Tensor, noise_cov: torch.Tensor) -> torch.Tensor:
+    def _log_experts(
+        self, x: torch.Tensor, u: torch.Tensor, noise_cov: torch.Tensor
+    ) -> torch.Tensor:
         """log N(ũ; b_tk + A_tk x, Σ_tk + Σ_ε) for all t, x (T, M, n), ũ (T, M, m) → (T, K, M)."""
         T, K = self.offset.shape[:2]
-        residual = (u[:, None] - self._expert_means(x, slice(None))).reshape(T * K, -1, self.action_dim)
+        residual = (u[:, None] - self._expert_means(x, slice(None))).reshape(
+            T * K, -1, self.action_dim
+        )
         tril = torch.linalg.cholesky(self.cov + noise_cov).reshape(T * K, self.action_dim, -1)
         return log_density(residual, tril).reshape(T, K, -1)
 
@@ -215,7 +235,9 @@ class MixturePolicy(GaussianPolicy):
             reseeded = self._split_dead_components(noise_cov)
             resp = self._responsibilities(x, u_total, noise_cov)[0]
         else:
-            resp = self._kmeans_plus_plus(x, u_total, w, fit_generator(self.seed, int(self.fit_count), x.device))
+            resp = self._kmeans_plus_plus(
+                x, u_total, w, fit_generator(self.seed, int(self.fit_count), x.device)
+            )
         for _ in range(self.em_iterations):
             self._m_step(x, u_total, w, resp, noise_cov)
             resp, log_joint = self._responsibilities(x, u_total, noise_cov)
@@ -235,8 +257,14 @@ class MixturePolicy(GaussianPolicy):
         """
         T, K = self.offset.shape[:2]
         residual = (x[:, None] - self.state_mean[:, :, None]).reshape(T * K, -1, self.state_dim)
-        log_x = log_density(residual, torch.linalg.cholesky(self.state_cov).reshape(T * K, self.state_dim, -1))
-        log_joint = self.log_weight[..., None] + log_x.reshape(T, K, -1) + self._log_experts(x, u, noise_cov)
+        log_x = log_density(
+            residual, torch.linalg.cholesky(self.state_cov).reshape(T * K, self.state_dim, -1)
+        )
+        log_joint = (
+            self.log_weight[..., None]
+            + log_x.reshape(T, K, -1)
+            + self._log_experts(x, u, noise_cov)
+        )
         return torch.softmax(log_joint, dim=1), log_joint
 
     def _m_step(self, x, u, w, resp, noise_cov) -> None:
@@ -255,9 +283,13 @@ class MixturePolicy(GaussianPolicy):
         scale = torch.diagonal(scatter, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)  # (T, K)
         eye_n = torch.eye(n, dtype=x.dtype, device=x.device)
         scatter = scatter + (self.ridge * scale + 1e-12)[..., None, None] * eye_n
+
         def expand(a):
             return a[:, None].expand(T, K, *a.shape[1:]).reshape(T * K, *a.shape[1:])
-        coef, total = weighted_least_squares(expand(x), expand(u), omega.reshape(T * K, N), self.ridge)
+
+        coef, total = weighted_least_squares(
+            expand(x), expand(u), omega.reshape(T * K, N), self.ridge
+        )
         self.log_weight.copy_(mass.clamp_min(1e-300).log())
         self.state_mean.copy_(mean)
         self.state_cov.copy_(project_psd(scatter, 0.0) + 1e-12 * scale[..., None, None] * eye_n)
@@ -322,6 +354,10 @@ class MixturePolicy(GaussianPolicy):
         share = dead.sum(-1, keepdim=True) + 1  # the heaviest is shared by itself and the dead
         new_weight = torch.where(dead | is_heavy, weight[rows, heavy][:, None] / share, weight)
         self.log_weight.copy_(new_weight.log() - new_weight.sum(-1, keepdim=True).log())
-        self.offset.add_(torch.where(dead[..., None], delta[:, None], torch.zeros_like(self.offset)))
-        self.offset.sub_(torch.where(is_heavy[..., None], delta[:, None], torch.zeros_like(self.offset)))
+        self.offset.add_(
+            torch.where(dead[..., None], delta[:, None], torch.zeros_like(self.offset))
+        )
+        self.offset.sub_(
+            torch.where(is_heavy[..., None], delta[:, None], torch.zeros_like(self.offset))
+        )
         return count

@@ -88,8 +88,13 @@ class MLPPolicy(GaussianPolicy):
         device: str | torch.device = "cpu",
     ) -> None:
         super().__init__(
-            horizon=horizon, state_dim=state_dim, action_dim=action_dim, init_std=init_std,
-            min_std=min_std, dtype=dtype, device=device,
+            horizon=horizon,
+            state_dim=state_dim,
+            action_dim=action_dim,
+            init_std=init_std,
+            min_std=min_std,
+            dtype=dtype,
+            device=device,
         )
         for name, value in (("epochs", epochs), ("patience", patience)):
             check_positive_int(name, value)
@@ -108,7 +113,11 @@ class MLPPolicy(GaussianPolicy):
         self.time_features, self.exploration = time_features, exploration
         self.epochs, self.batch_size = epochs, batch_size
         self.learning_rate, self.weight_decay = float(learning_rate), float(weight_decay)
-        self.validation_fraction, self.patience, self.seed = float(validation_fraction), patience, seed
+        self.validation_fraction, self.patience, self.seed = (
+            float(validation_fraction),
+            patience,
+            seed,
+        )
         kw = self._kw
         sizes = (state_dim + 1 + 2 * time_features, *hidden, action_dim)
         layers: list[nn.Module] = []
@@ -201,7 +210,12 @@ class MLPPolicy(GaussianPolicy):
         self.action_scale.copy_(a_scale)
 
     def _loss(
-        self, t: torch.Tensor, x: torch.Tensor, u: torch.Tensor, whiten: torch.Tensor, w: torch.Tensor
+        self,
+        t: torch.Tensor,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        whiten: torch.Tensor,
+        w: torch.Tensor,
     ) -> torch.Tensor:
         """Σ_i w_i |L_t⁻¹(ũ_i − μ_θ(x_i, t_i))|², the weighted NLL up to constants.
 
@@ -235,7 +249,13 @@ class MLPPolicy(GaussianPolicy):
         with torch.no_grad():  # L_t⁻¹ of the current total covariance, one per pair
             whiten = torch.linalg.inv(torch.linalg.cholesky(self.cov + noise_cov))  # (T, m, m)
         t_all = torch.arange(T, device=x.device).repeat_interleave(N)
-        data = (t_all, x.reshape(T * N, -1), u_total.reshape(T * N, -1), whiten[t_all], w.reshape(-1) / T)
+        data = (
+            t_all,
+            x.reshape(T * N, -1),
+            u_total.reshape(T * N, -1),
+            whiten[t_all],
+            w.reshape(-1) / T,
+        )
         train, held_out = self._split(data, generator)
         epochs = self._adam(train, held_out, generator)
         with torch.no_grad():
@@ -246,7 +266,11 @@ class MLPPolicy(GaussianPolicy):
             self.fit_exploration(total, noise_cov)
             loss = float(self._loss(*data))
             self.fit_count += 1
-        return {"exploration_std": float(self.exploration_std.mean()), "fit_loss": loss, "fit_epochs": float(epochs)}
+        return {
+            "exploration_std": float(self.exploration_std.mean()),
+            "fit_loss": loss,
+            "fit_epochs": float(epochs),
+        }
 
     def _split(self, data, generator):
         """A random held-out share of the pairs (``validation_fraction``), or none."""
@@ -265,10 +289,17 @@ class MLPPolicy(GaussianPolicy):
         scale = size / batch  # an unbiased estimate of the full weighted sum
         best, best_state, stale = math.inf, None, 0
         for epoch in range(1, self.epochs + 1):  # noqa: B007 (returned: the epochs run)
-            order = (torch.randperm(size, generator=generator, device=train[0].device)
-                     if batch < size else None)
+            order = (
+                torch.randperm(size, generator=generator, device=train[0].device)
+                if batch < size
+                else None
+            )
             for start in range(0, size - batch + 1, batch):
-                part = train if order is None else tuple(d[order[start:start + batch]] for d in train)
+                part = (
+                    train
+                    if order is None
+                    else tuple(d[order[start : start + batch]] for d in train)
+                )
                 optimiser.zero_grad(set_to_none=True)
                 loss = self._loss(*part) * scale
                 loss.backward()

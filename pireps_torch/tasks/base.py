@@ -57,7 +57,9 @@ class Task(Protocol):
     @property
     def action_dim(self) -> int: ...
 
-    def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def initial_state(
+        self, num_samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """x_0 ~ μ, shape (N, n)."""
         ...
 
@@ -108,7 +110,15 @@ def check_states(task: Task, states: object, name: str = "states") -> torch.Tens
     """``states`` of ``task``: (T+1, N, n) on the task's dtype and device (the rewards are
     per step, so a batch of another length or rank would be rewarded at the wrong steps)."""
     kw = task.noise_cov
-    check_tensor(name, states, last=task.state_dim, dtype=kw.dtype, device=kw.device, min_ndim=3, owner="the task")
+    check_tensor(
+        name,
+        states,
+        last=task.state_dim,
+        dtype=kw.dtype,
+        device=kw.device,
+        min_ndim=3,
+        owner="the task",
+    )
     if states.ndim != 3 or states.shape[0] != task.horizon + 1:
         raise ValueError(
             f"{name} must have shape (T+1={task.horizon + 1}, N, n={task.state_dim}) (x_0 … x_T of "

@@ -81,13 +81,21 @@ class ObstacleTask(TaskDefaults):
     ) -> None:
         check_positive("dt", dt)
         check_positive_int("horizon", horizon)
-        for name, value in (("goal_distance", goal_distance), ("obstacle_radius", obstacle_radius),
-                            ("goal_tolerance", goal_tolerance), ("noise_std", noise_std),
-                            ("temperature", temperature)):
+        for name, value in (
+            ("goal_distance", goal_distance),
+            ("obstacle_radius", obstacle_radius),
+            ("goal_tolerance", goal_tolerance),
+            ("noise_std", noise_std),
+            ("temperature", temperature),
+        ):
             check_positive(name, value)
-        for name, value in (("goal_weight", goal_weight), ("velocity_weight", velocity_weight),
-                            ("obstacle_weight", obstacle_weight), ("initial_spread", initial_spread),
-                            ("obstacle_position", obstacle_position)):
+        for name, value in (
+            ("goal_weight", goal_weight),
+            ("velocity_weight", velocity_weight),
+            ("obstacle_weight", obstacle_weight),
+            ("initial_spread", initial_spread),
+            ("obstacle_position", obstacle_position),
+        ):
             check_non_negative(name, value)
         check_int_at_least("goal_steps", goal_steps, 1)
         if goal_steps > horizon + 1:
@@ -116,7 +124,9 @@ class ObstacleTask(TaskDefaults):
     def action_dim(self) -> int:
         return 2
 
-    def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def initial_state(
+        self, num_samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """At rest at the origin with a small uniform spread, shape (N, 4)."""
         num_samples = check_initial_state_call(self, num_samples, generator)
         u = torch.rand(num_samples, 4, generator=generator, **self._kw) * 2 - 1

@@ -72,13 +72,17 @@ class LinearQuadraticTask(TaskDefaults):
             raise ConfigError(f"A must be a square (n, n) matrix, got shape {tuple(self.A.shape)}")
         n = self.A.shape[-1]
         if self.B.ndim != 2 or self.B.shape[0] != n or self.B.shape[1] == 0:
-            raise ConfigError(f"B must have shape (n={n}, m) (n the size of A), got {tuple(self.B.shape)}")
+            raise ConfigError(
+                f"B must have shape (n={n}, m) (n the size of A), got {tuple(self.B.shape)}"
+            )
         for name, value in (("A", self.A), ("B", self.B)):
             if not bool(torch.isfinite(value).all()):
                 raise ConfigError(f"{name} must be finite, got {value.tolist()}")
         self.state_cost = torch.as_tensor(state_cost, **kw)
         if self.state_cost.shape != (n, n):
-            raise ValueError(f"state_cost must have shape ({n}, {n}), got {tuple(self.state_cost.shape)}")
+            raise ValueError(
+                f"state_cost must have shape ({n}, {n}), got {tuple(self.state_cost.shape)}"
+            )
         self.dynamics = LinearGaussianDynamics(A=self.A, B=self.B, dt=dt, **kw)
         self.horizon, self.temperature = horizon, float(temperature)
         mean = torch.zeros(n, **kw) if initial_mean is None else torch.as_tensor(initial_mean, **kw)
@@ -99,7 +103,9 @@ class LinearQuadraticTask(TaskDefaults):
     def action_dim(self) -> int:
         return self.B.shape[-1]
 
-    def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def initial_state(
+        self, num_samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """x_0 ~ N(initial_mean, diag(initial_std²)), shape (N, n)."""
         num_samples = check_initial_state_call(self, num_samples, generator)
         xi = standard_normal((num_samples, self.state_dim), generator=generator, **self._kw)
@@ -155,8 +161,15 @@ def double_integrator(
 ) -> LinearQuadraticTask:
     """A 1-D double integrator (position, velocity) driven to the origin."""
     return LinearQuadraticTask(
-        A=[[1.0, dt], [0.0, 1.0]], B=[[0.5 * dt * dt], [dt]],
-        state_cost=[[position_cost, 0.0], [0.0, velocity_cost]], horizon=horizon, dt=dt,
-        noise_std=noise_std, temperature=temperature, initial_mean=[initial_position, 0.0],
-        initial_std=initial_std, dtype=dtype, device=device,
+        A=[[1.0, dt], [0.0, 1.0]],
+        B=[[0.5 * dt * dt], [dt]],
+        state_cost=[[position_cost, 0.0], [0.0, velocity_cost]],
+        horizon=horizon,
+        dt=dt,
+        noise_std=noise_std,
+        temperature=temperature,
+        initial_mean=[initial_position, 0.0],
+        initial_std=initial_std,
+        dtype=dtype,
+        device=device,
     )

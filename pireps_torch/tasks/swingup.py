@@ -102,7 +102,9 @@ class SwingUpTask(TaskDefaults):
         check_non_negative("velocity_weight", velocity_weight)
         check_int_at_least("reward_steps", reward_steps, 1)
         if reward_steps > horizon + 1:
-            raise ValueError(f"reward_steps must be <= horizon + 1 = {horizon + 1}, got {reward_steps}")
+            raise ValueError(
+                f"reward_steps must be <= horizon + 1 = {horizon + 1}, got {reward_steps}"
+            )
         check_non_negative("initial_angle_spread", initial_angle_spread)
         check_non_negative("initial_velocity_spread", initial_velocity_spread)
         check_positive("success_threshold", success_threshold)
@@ -110,19 +112,31 @@ class SwingUpTask(TaskDefaults):
         self.num_links, self.horizon, self.temperature = num_links, horizon, float(temperature)
         self.reward_steps, self.success_threshold = reward_steps, float(success_threshold)
         self.angle_weight, self.velocity_weight = float(angle_weight), float(velocity_weight)
-        self.angle_spread, self.velocity_spread = float(initial_angle_spread), float(initial_velocity_spread)
+        self.angle_spread, self.velocity_spread = (
+            float(initial_angle_spread),
+            float(initial_velocity_spread),
+        )
         self.clip_command = bool(clip_command)
         if inertia == "rod":
             moment = link_mass * link_length**2 / 12.0
         else:
             moment = link_mass * (link_length**2 + 1e-4) / 3.0
         self.dynamics = NLinkPendulum(
-            num_links=num_links, dt=dt, link_lengths=link_length, link_masses=link_mass,
-            inertias=moment, friction=friction,
+            num_links=num_links,
+            dt=dt,
+            link_lengths=link_length,
+            link_masses=link_mass,
+            inertias=moment,
+            friction=friction,
             torque_limit=None if clip_command else torque_limit,
-            integrator=integrator, substeps=substeps, compile=bool(compile), **kw,
+            integrator=integrator,
+            substeps=substeps,
+            compile=bool(compile),
+            **kw,
         )
-        self.torque_limit = torch.full((num_links,), float(torque_limit), **kw) if clip_command else None
+        self.torque_limit = (
+            torch.full((num_links,), float(torque_limit), **kw) if clip_command else None
+        )
         self.noise_cov = control_noise_cov(noise_std, dt, num_links, **kw)
         self.noise_std = float(noise_std)
         self._kw = kw
@@ -135,7 +149,9 @@ class SwingUpTask(TaskDefaults):
     def action_dim(self) -> int:
         return self.num_links
 
-    def initial_state(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    def initial_state(
+        self, num_samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
         """Hanging down with a small uniform spread, shape (N, 2n)."""
         num_samples = check_initial_state_call(self, num_samples, generator)
         n = self.num_links
@@ -170,4 +186,3 @@ class SwingUpTask(TaskDefaults):
             "balance_error": float(rms.mean()),
             "success_rate": float((rms < self.success_threshold).to(rms.dtype).mean()),
         }
-
