@@ -19,9 +19,13 @@ and ``load_state_dict(plain)`` (returns the restored state) on the state object.
 from __future__ import annotations
 
 import dataclasses
+import errno
+import io
+import math
 import os
 import pickle
 import re
+import tempfile
 import zipfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -99,11 +103,40 @@ def save_checkpoint(
         **(extra or {}),
     }
     check_plain(payload, "checkpoint")  # what weights_only=True could not load is never written
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    return write_atomically(path, buffer.getvalue())
+
+
+def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temp file of this process, then rename.
+
+    A crash, a full disk or a second writer leaves the previous file or the new one, never
+    half a file, and no temp file behind.
+
+    Raises:
+        OSError: the write failed (``errno.ENOSPC``: the disk is full); ``path`` is as it was.
+    """
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f"{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
     return path
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """Whether ``err`` says the file system (or the user's quota) is full."""
+    return isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
 def check_plain(obj: Any, where: str) -> None:
@@ -229,7 +262,66 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
         raise CheckpointError(f"checkpoint {path} lacks the keys {missing}")
     if payload["format"] != FORMAT:
         raise CheckpointError(f"checkpoint {path} has format {payload['format']!r}, expected {FORMAT!r}")
+    iteration = payload["iteration"]
+    if isinstance(iteration, bool) or not isinstance(iteration, int) or iteration < 0:
+        raise CheckpointError(f"checkpoint {path}: iteration must be an integer >= 0, got {iteration!r}")
+    if not isinstance(payload["policy_class"], str):
+        raise CheckpointError(f"checkpoint {path}: policy_class must be a class path, got {payload['policy_class']!r}")
+    if not isinstance(payload["policy_kwargs"], Mapping) or not all(isinstance(k, str) for k in payload["policy_kwargs"]):
+        raise CheckpointError(f"checkpoint {path}: policy_kwargs must be a dict of keyword arguments")
+    state = payload["policy_state"]
+    if not isinstance(state, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
+    ):
+        raise CheckpointError(f"checkpoint {path}: policy_state must be a dict of named tensors")
     return payload
+
+
+def check_policy_state(path: str | os.PathLike, policy: torch.nn.Module, state: Mapping[str, Any]) -> None:
+    """Refuse a policy state that does not fit ``policy`` before it is loaded into it.
+
+    The entries must be the policy's own (names, shapes, dtypes of ``policy.state_dict()``),
+    floating-point ones finite, and every covariance (an entry named ``cov`` or ``…_cov``
+    whose last two dimensions are square) symmetric positive definite. A policy may check
+    more of its own invariants with a method ``check_state(state)`` raising ValueError.
+
+    Raises:
+        CheckpointError: naming the file and the entry.
+    """
+    own = policy.state_dict()
+    where = f"checkpoint {path}: policy_state"
+    if set(state) != set(own):
+        missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        raise CheckpointError(f"{where} does not fit {class_path(policy)}: missing {missing}, unexpected {unexpected}")
+    for name, value in state.items():
+        expected = own[name]
+        if value.shape != expected.shape or value.dtype != expected.dtype:
+            raise CheckpointError(
+                f"{where}[{name!r}] is {value.dtype} of shape {tuple(value.shape)}, "
+                f"{class_path(policy)} has {expected.dtype} of shape {tuple(expected.shape)}"
+            )
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            bad = int((~torch.isfinite(value)).sum())
+            raise CheckpointError(f"{where}[{name!r}] has {bad} NaN/Inf entries")
+        if (name == "cov" or name.endswith("_cov") or name.endswith(".cov")) and value.dim() >= 2 and value.shape[-1] == value.shape[-2]:
+            if value.numel() and not torch.allclose(value, value.transpose(-1, -2), rtol=1e-6, atol=1e-12):
+                raise CheckpointError(f"{where}[{name!r}] is not symmetric")
+            if value.numel() and bool((torch.linalg.cholesky_ex(value).info != 0).any()):
+                raise CheckpointError(f"{where}[{name!r}] is not positive definite")
+    check = getattr(policy, "check_state", None)
+    if callable(check):
+        try:
+            check(state)
+        except ValueError as err:
+            raise CheckpointError(f"{where}: {err}") from err
+
+
+def check_finite_number(value: Any, what: str, *, at_least: float | None = None) -> None:
+    """Raise `CheckpointError` unless ``value`` is a finite real number (≥ ``at_least``)."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or (at_least is not None and value < at_least):
+        bound = "" if at_least is None else f" >= {at_least:g}"
+        raise CheckpointError(f"{what} must be a finite number{bound}, got {value!r}")
 
 
 _REGISTERED_POLICIES: dict[str, type] = {}
@@ -307,10 +399,11 @@ def load_policy(
         kwargs.update(dtype=first.dtype, device=first.device)
     try:
         policy = cls(**kwargs)
-    except (TypeError, ValueError) as err:
+    except Exception as err:  # a user's class may raise anything for arguments it cannot take
         raise CheckpointError(f"checkpoint {path}: {target} cannot be rebuilt from {kwargs}: {err}") from err
+    check_policy_state(path, policy, state)
     try:
         policy.load_state_dict(state)
-    except (RuntimeError, KeyError) as err:
+    except (RuntimeError, KeyError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path}: the policy state does not fit {target}: {err}") from err
     return policy

@@ -32,10 +32,11 @@ from hydra.types import RunMode
 from hydra.utils import get_class, instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from pireps_torch.checkpoint import checkpoint_file
+from pireps_torch.checkpoint import CheckpointError, checkpoint_file
 from pireps_torch.compatibility import check_compatible
 from pireps_torch.tasks.base import resolve_dtype
 from pireps_torch.training import ProgressCallback, Trainer, TrainingFailed
+from pireps_torch.training.resources import directory_busy, hold_directory
 
 from pireps_torch.validation import (
     ConfigError,
@@ -257,12 +258,34 @@ def _job_config(config: DictConfig) -> DictConfig:
     return job
 
 
-def _validate_or_exit(config: DictConfig, output_dir: Path | None, where: str = "") -> None:
+def _refuse(where: str, message: str) -> None:
+    print(f"invalid configuration{where}: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def _validate_or_exit(
+    config: DictConfig, output_dir: Path | None, where: str = "", *, hold: bool = False
+) -> None:
+    """Validate; on any failure print one line and exit 2 (Hydra would only warn).
+
+    With ``hold``, ``output_dir`` is first checked to be free of another run, and after a
+    successful validation created and locked for this process (`hold_directory`), so that
+    nothing (not even Hydra's ``.hydra/``) is written into a directory that is busy, not
+    writable, or whose config is bad.
+    """
     try:
+        if hold and output_dir is not None:
+            busy = directory_busy(output_dir)
+            if busy:
+                raise ConfigError(busy)
         validate(_job_config(config), output_dir)
-    except ConfigError as err:
-        print(f"invalid configuration{where}: {err}", file=sys.stderr)
-        sys.exit(2)
+        if hold and output_dir is not None:
+            hold_directory(output_dir)
+    except (ConfigError, CheckpointError) as err:
+        _refuse(where, str(err))
+    except Exception as err:  # a check that failed in a way it does not name: still exit 2
+        what = f"{output_dir}" if output_dir is not None else "config"
+        _refuse(where, f"{what}: {type(err).__name__}: {err}")
 
 
 def _sweep_jobs(config: DictConfig) -> list[list[str]] | None:
@@ -299,10 +322,19 @@ class ValidateConfig(Callback):
     """
 
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
-        output_dir = Path(str(OmegaConf.select(config, "hydra.run.dir")))
-        _validate_or_exit(config, output_dir)
+        try:
+            output_dir = Path(str(OmegaConf.select(config, "hydra.run.dir")))
+        except Exception as err:  # an interpolation that does not resolve
+            _refuse("", f"hydra.run.dir: {type(err).__name__}: {err}")
+        _validate_or_exit(config, output_dir, hold=True)
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        try:
+            self._check_sweep(config)
+        except Exception as err:  # composing a job failed: exit 2, not Hydra's warning
+            _refuse("", f"the sweep: {type(err).__name__}: {err}")
+
+    def _check_sweep(self, config: DictConfig) -> None:
         resume = OmegaConf.select(config, "resume")
         if resume not in (None, RESUME_AUTO):
             print(f"invalid configuration: {_MULTIRUN_RESUME.format(resume)}", file=sys.stderr)

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from pireps_torch.algorithms.base import Algorithm
-from pireps_torch.checkpoint import CHECKPOINT_NAME, checkpoint_file
+from pireps_torch.checkpoint import CHECKPOINT_NAME, checkpoint_file, is_disk_full
 from pireps_torch.logger import RunLogger
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import rollout
@@ -47,7 +47,13 @@ from pireps_torch.training.faults import (
     check_finite_policy,
 )
 from pireps_torch.training.persistence import RunState
-from pireps_torch.validation import check_int_at_least, check_positive_int
+from pireps_torch.training.resources import (
+    check_memory,
+    directory_busy,
+    hold_directory,
+    release_directory,
+)
+from pireps_torch.validation import ConfigError, check_int_at_least, check_positive_int
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +120,7 @@ class Trainer:
         self.task, self.policy, self.algorithm = task, policy, algorithm
         self.output_dir = Path(output_dir)
         self.iterations, self.checkpoint_every, self.seed = iterations, checkpoint_every, seed
+        self.eval_samples = eval_samples
         self.callbacks = [
             *default_callbacks(
                 eval_every=eval_every, eval_samples=eval_samples, checkpoint_every=checkpoint_every
@@ -135,6 +142,16 @@ class Trainer:
     def _start(self) -> RunState:
         """The run's start: afresh, or restored from ``resume_from``."""
         device = self.task.noise_cov.device
+        busy = directory_busy(self.output_dir)
+        if busy:
+            raise ConfigError(busy)
+        check_memory(
+            task=self.task,
+            policy=self.policy,
+            algorithm=self.algorithm,
+            eval_samples=self.eval_samples,
+            device=device,
+        )
         if self.resume_from is None:
             return persistence.fresh_state(
                 output_dir=self.output_dir,
@@ -154,9 +171,11 @@ class Trainer:
         )
 
     def check(self) -> None:
-        """Every check `run` makes before it writes anything: the resume point (readable,
-        same settings, same policy class, not past ``iterations``), or, for a fresh run, that
-        ``output_dir`` holds no checkpoint to overwrite and the algorithm state can be stored.
+        """Every check `run` makes before it writes anything: that no other run holds
+        ``output_dir`` and one iteration fits in free memory (`resources`); the resume point
+        (every field of the checkpoint, against this run's settings and policy), or, for a
+        fresh run, that ``output_dir`` holds no checkpoint to overwrite and the algorithm
+        state can be stored.
         Resuming loads the checkpoint's policy state into the policy.
 
         Raises:
@@ -184,10 +203,14 @@ class Trainer:
         self.state = state = self._start()
         resumed = self.resume_from is not None
         in_place = resumed and self.resume_from.parent.resolve() == self.output_dir.resolve()
-        self.output_dir.mkdir(parents=True, exist_ok=True)
-        self.logger = RunLogger(
-            log_dir=self.output_dir, purge_step=state.iteration + 1 if in_place else None
-        )
+        hold_directory(self.output_dir)  # until the run ends; the OS drops it if killed
+        try:
+            self.logger = RunLogger(
+                log_dir=self.output_dir, purge_step=state.iteration + 1 if in_place else None
+            )
+        except BaseException:
+            release_directory(self.output_dir)
+            raise
         if resumed:
             log.info("resuming %s from iteration %d", self.resume_from, state.iteration)
             if not in_place:
@@ -211,6 +234,10 @@ class Trainer:
             for cb in callbacks:
                 cb.on_training_end(self)
             summary["status"] = "completed"
+        except OSError as err:  # disk full, a file system gone read-only, …
+            failed = self.storage_failure(err)
+            summary.update(status="failed", failed_iteration=failed.iteration, error=str(failed))
+            raise failed from err
         except TrainingFailed as err:
             summary.update(status="failed", failed_iteration=err.iteration, error=str(err))
             raise
@@ -221,7 +248,10 @@ class Trainer:
             summary.update(status="failed", error=f"{type(err).__name__}: {err}")
             raise
         finally:
-            self._close()
+            try:
+                self._close()
+            finally:
+                release_directory(self.output_dir)
         return summary
 
     def _untrained_row(self, callbacks: list[Callback]) -> None:
@@ -244,8 +274,14 @@ class Trainer:
             output_dir=str(self.output_dir),
             tensorboard_dir=str(self.logger.tensorboard_dir),
         )
-        self.write_summary()
-        self.logger.close()
+        try:  # on a full disk this may fail too: the error already raised says so
+            self.write_summary()
+        except OSError as err:
+            log.error("metrics.json could not be written: %s", err)
+        try:
+            self.logger.close()
+        except OSError as err:
+            log.error("TensorBoard events could not be written: %s", err)
 
     def _iteration(self, iteration: int, callbacks: list[Callback]) -> None:
         """Rollouts, update, the callbacks; the state advances only when the update is sound."""
@@ -302,6 +338,22 @@ class Trainer:
             kept = f"the last good checkpoint, of iteration {kept_at}, is kept in {self.checkpoint_path}"
         return TrainingFailed(
             f"iteration {iteration} failed in the {stage}: {str(err).rstrip('.')}; {kept}",
+            iteration=iteration,
+            checkpoint_iteration=kept_at,
+        )
+
+    def storage_failure(self, err: OSError) -> TrainingFailed:
+        """The `TrainingFailed` for a write that failed (``disk full`` when it is)."""
+        iteration = self.state.iteration + 1 if self.state is not None else 0
+        what = "disk full" if is_disk_full(err) else "a file could not be written"
+        file = f" writing {err.filename}" if err.filename else ""
+        kept_at = self.state.checkpoint_iteration
+        if kept_at is None:
+            kept = "no checkpoint had been written yet"
+        else:
+            kept = f"the last good checkpoint, of iteration {kept_at}, is kept in {self.checkpoint_path}"
+        return TrainingFailed(
+            f"{what}{file} ({err.strerror or err}) in {self.output_dir}; {kept}",
             iteration=iteration,
             checkpoint_iteration=kept_at,
         )

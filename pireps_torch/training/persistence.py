@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,12 +23,15 @@ from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.checkpoint import (
     CHECKPOINT_NAME,
     CheckpointError,
+    check_finite_number,
     check_plain,
+    check_policy_state,
     class_path,
     load_checkpoint,
     save_checkpoint,
     state_from_plain,
     state_to_plain,
+    write_atomically,
 )
 from pireps_torch.describe import DescriptionError, describe
 from pireps_torch.logger import flatten_config
@@ -131,38 +133,78 @@ def restored_state(
     """
     try:
         payload = load_checkpoint(path)
+        return _restore(
+            path, payload, output_dir=output_dir, policy=policy, algorithm=algorithm,
+            device=device, config=config, iterations=iterations,
+        )
     except CheckpointError as err:
         raise ConfigError(f"resume: {err}") from err
+
+
+def _restore(
+    path: Path,
+    payload: dict[str, Any],
+    *,
+    output_dir: Path,
+    policy: Policy,
+    algorithm: Algorithm,
+    device: torch.device,
+    config: dict[str, Any],
+    iterations: int,
+) -> RunState:
+    """`restored_state` after the file is read: every field checked before any is used."""
+    where = f"checkpoint {path}"
     missing = [k for k in ("rng", "algorithm_state", "history") if k not in payload]
     if missing:
-        raise ConfigError(
-            f"resume: {path} lacks {missing}; a Trainer that resumes did not write it"
-        )
+        raise CheckpointError(f"{where} lacks {missing}; a Trainer that resumes did not write it")
     if payload["policy_class"] != class_path(policy):
-        raise ConfigError(
-            f"resume: {path} holds a {payload['policy_class']}, "
-            f"this run's policy is a {class_path(policy)}"
+        raise CheckpointError(
+            f"{where} holds a {payload['policy_class']}, this run's policy is a {class_path(policy)}"
         )
-    if config and payload.get("config"):
-        changed = config_differences(payload["config"], config)
+    if config:
+        saved = payload.get("config")
+        if not isinstance(saved, Mapping):
+            raise CheckpointError(
+                f"{where}: config must be the settings the run was made with (a dict), got "
+                f"{'nothing' if saved is None else type(saved).__name__}; without it the "
+                "settings cannot be compared"
+            )
+        changed = config_differences(saved, config)
         if changed:
-            raise ConfigError(
-                f"resume: {path} was made with other settings ({'; '.join(changed)}); "
+            raise CheckpointError(
+                f"{where} was made with other settings ({'; '.join(changed)}); "
                 f"a resumed run may change only {', '.join(RESUMABLE_KEYS)}"
             )
-    iteration = int(payload["iteration"])
+    iteration = payload["iteration"]
     if iteration > iterations:
         raise ConfigError(f"iterations={iterations} but {path} is already at iteration {iteration}")
+    history = _checked_history(where, payload["history"], iteration)
+    resumed_from = payload.get("resumed_from", [])
+    if not isinstance(resumed_from, list) or not all(
+        isinstance(i, int) and not isinstance(i, bool) and 0 <= i <= iteration for i in resumed_from
+    ):
+        raise CheckpointError(f"{where}: resumed_from must be a list of iterations <= {iteration}")
+    elapsed = payload.get("elapsed_s", 0.0)
+    check_finite_number(elapsed, f"{where}: elapsed_s", at_least=0.0)
+    check_policy_state(path, policy, payload["policy_state"])
+    rng = payload["rng"]
+    if not isinstance(rng, Mapping) or set(rng) != {"train", "eval"}:
+        raise CheckpointError(f"{where}: rng must hold the 'train' and 'eval' generator states")
+    train_gen, eval_gen = _generator(0, device), _generator(0, device)
+    for name, gen in (("train", train_gen), ("eval", eval_gen)):
+        _set_generator_state(where, name, gen, rng[name])
+    try:
+        state = state_from_plain(algorithm.init_state(), payload["algorithm_state"], device=device)
+    except Exception as err:  # a malformed state may fail any constructor it is fed to
+        raise CheckpointError(
+            f"{where}: algorithm_state cannot be restored for {class_path(algorithm)}: "
+            f"{type(err).__name__}: {err}"
+        ) from err
+    _check_finite_tensors(f"{where}: algorithm_state", payload["algorithm_state"])
     try:
         policy.load_state_dict(payload["policy_state"])
-    except (RuntimeError, KeyError) as err:
-        raise ConfigError(
-            f"resume: the policy state in {path} does not fit this policy: {err}"
-        ) from err
-    state = state_from_plain(algorithm.init_state(), payload["algorithm_state"], device=device)
-    train_gen, eval_gen = _generator(0, device), _generator(0, device)
-    train_gen.set_state(payload["rng"]["train"])
-    eval_gen.set_state(payload["rng"]["eval"])
+    except (RuntimeError, KeyError, ValueError) as err:
+        raise CheckpointError(f"{where}: the policy state does not fit this policy: {err}") from err
     own = output_dir / CHECKPOINT_NAME
     in_place = path.resolve() == own.resolve()
     if not in_place and own.exists():
@@ -175,11 +217,65 @@ def restored_state(
         state,
         train_gen,
         eval_gen,
-        history=list(payload["history"]),
-        resumed_from=[*payload.get("resumed_from", []), iteration],
-        elapsed_s=float(payload.get("elapsed_s", 0.0)),
+        history=history,
+        resumed_from=[*resumed_from, iteration],
+        elapsed_s=float(elapsed),
         checkpoint_iteration=iteration if in_place else None,
     )
+
+
+def _checked_history(where: str, history: Any, iteration: int) -> list[dict[str, float]]:
+    """The history, if it is rows ``{"iteration": i, "group/name": number, …}`` for
+    i = 0 … ``iteration`` in order."""
+    if not isinstance(history, list) or not all(isinstance(row, Mapping) for row in history):
+        raise CheckpointError(f"{where}: history must be a list of rows (dicts)")
+    steps = [row.get("iteration") for row in history]
+    if steps != list(range(iteration + 1)):
+        raise CheckpointError(
+            f"{where}: history must have one row per iteration 0 … {iteration} in order, "
+            f"has iterations {steps[:3]}…{steps[-3:]} ({len(steps)} rows)"
+        )
+    for row in history:
+        for key, value in row.items():
+            if not isinstance(key, str) or isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise CheckpointError(
+                    f"{where}: history row {row.get('iteration')}: {key!r} must be a number, got {value!r}"
+                )
+    return [dict(row) for row in history]
+
+
+def _set_generator_state(where: str, name: str, gen: torch.Generator, state: Any) -> None:
+    """``gen.set_state(state)`` for a state of the generator's own kind (a uint8 tensor of its size)."""
+    expected = gen.get_state()
+    if not (
+        isinstance(state, torch.Tensor)
+        and state.dtype == torch.uint8
+        and state.shape == expected.shape
+    ):
+        got = f"{state.dtype} of shape {tuple(state.shape)}" if isinstance(state, torch.Tensor) else type(state).__name__
+        raise CheckpointError(
+            f"{where}: rng[{name!r}] must be a generator state (uint8 of shape "
+            f"{tuple(expected.shape)}), got {got}"
+        )
+    try:
+        gen.set_state(state.cpu() if gen.device.type == "cpu" else state)
+    except (RuntimeError, ValueError, TypeError) as err:
+        raise CheckpointError(f"{where}: rng[{name!r}] is not a valid generator state: {err}") from err
+
+
+def _check_finite_tensors(where: str, plain: Any) -> None:
+    """No NaN/Inf in any floating tensor or float of a plain structure."""
+    if isinstance(plain, torch.Tensor):
+        if plain.is_floating_point() and not torch.isfinite(plain).all():
+            raise CheckpointError(f"{where} holds NaN/Inf")
+    elif isinstance(plain, float) and not math.isfinite(plain):
+        raise CheckpointError(f"{where} holds {plain}")
+    elif isinstance(plain, Mapping):
+        for key, value in plain.items():
+            _check_finite_tensors(f"{where}[{key!r}]", value)
+    elif isinstance(plain, (list, tuple)):
+        for i, value in enumerate(plain):
+            _check_finite_tensors(f"{where}[{i}]", value)
 
 
 def save_run(
@@ -250,12 +346,8 @@ def write_summary(
 ) -> Path:
     """Atomically write metrics.json: ``summary``, the latest evaluation as ``final``, the history."""
     path = output_dir / METRICS_NAME
-    tmp = path.with_suffix(path.suffix + ".tmp")
     payload = {**summary, "final": latest_evaluation(history), "history": history}
-    with open(tmp, "w") as f:
-        json.dump(_finite(payload), f, indent=1)
-    os.replace(tmp, path)
-    return path
+    return write_atomically(path, json.dumps(_finite(payload), indent=1).encode())
 
 
 def _finite(obj: Any) -> Any:
