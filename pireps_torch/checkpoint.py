@@ -128,11 +128,13 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(err, OSError) and not err.filename:  # a failed write names no file
+            raise OSError(err.errno, err.strerror, str(path)) from err
         raise
     return path
 

@@ -344,7 +344,7 @@ class Trainer:
 
     def storage_failure(self, err: OSError) -> TrainingFailed:
         """The `TrainingFailed` for a write that failed (``disk full`` when it is)."""
-        iteration = self.state.iteration + 1 if self.state is not None else 0
+        iteration = self.state.iteration  # the iteration whose files could not be written
         what = "disk full" if is_disk_full(err) else "a file could not be written"
         file = f" writing {err.filename}" if err.filename else ""
         kept_at = self.state.checkpoint_iteration
