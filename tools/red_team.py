@@ -53,10 +53,16 @@ def record(case: str, rc: int | None, message: str, kept: str, held: bool) -> No
     print(f"{'held' if held else 'FAIL'} | {case} | {rc} | {message[:150]} | {kept}", flush=True)
 
 
+def said(r: subprocess.CompletedProcess) -> str:
+    """The line a user reads first: the outcome (Hydra's log goes to stdout, refusals to stderr)."""
+    return first_message(r.stderr + "\n" + r.stdout)
+
+
 def first_message(stderr: str) -> str:
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
     for ln in lines:
-        if "invalid configuration" in ln or "training failed" in ln or "Traceback" in ln:
+        keys = ("invalid configuration", "training failed", "Traceback", "finished", "nothing to do")
+        if any(k in ln for k in keys):
             return re.sub(r"^\[[^]]*\]\[[^]]*\]\[[^]]*\] - ", "", ln).strip()
     return lines[-1].strip() if lines else ""
 
@@ -298,7 +304,7 @@ def kill_cases(out: Path, reference: dict, count: int, seed: int) -> None:
         resumed = cli([*overrides, "iterations=30", f"hydra.run.dir={run_dir}"])  # resume=auto
         final = torch.load(run_dir / "checkpoint.pt", weights_only=True)["policy_state"]
         same = all(torch.equal(final[n], reference[n]) for n in reference)
-        msg = resumed.stdout.splitlines()[0] if resumed.stdout else first_message(resumed.stderr)
+        msg = said(resumed)
         held = resumed.returncode == 0 and same and not temps
         record(
             f"SIGKILL after {'no checkpoint' if at is None else f'checkpoint {at}'} "
@@ -331,13 +337,20 @@ def disk_cases(out: Path, base: Path) -> None:
             ckpt = None
             with contextlib.suppress(Exception):
                 ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)["iteration"]
-            msg = first_message(r.stderr)
+            msg = said(r)
             held = r.returncode == 3 and "disk full" in msg and not temps and "Traceback" not in r.stderr
+            held = held and status == "failed"
+            kept_copy = out / f"kept_{size}"
+            if run_dir.exists():
+                shutil.copytree(run_dir, kept_copy, dirs_exist_ok=True)
             record(f"disk full ({size} file system, 200 iterations)", r.returncode, msg,
                    f"checkpoint of iteration {ckpt}; metrics.json status {status}; temp files: {temps or 'none'}", held)
-            if ckpt is not None:  # the kept checkpoint loads and resumes once space is back
-                subprocess.run(["umount", str(mnt)])
-                # resume from the kept copy on a normal disk
+            if ckpt is not None:  # the kept checkpoint resumes once there is space
+                lock = kept_copy / ".lock"
+                r = cli([*LQ, "iterations=200", "checkpoint_every=3", f"resume={kept_copy}"])
+                msg = said(r)
+                record(f"resume the run of the full disk ({size}) where there is space", r.returncode, msg,
+                       f"lock file {'reused' if lock.exists() else 'absent'}", r.returncode == 0 and f"resumed from iteration {ckpt}" in msg)
         finally:
             subprocess.run(["umount", str(mnt)], capture_output=True)
 
@@ -345,12 +358,12 @@ def disk_cases(out: Path, base: Path) -> None:
     if mount_tmpfs(mnt, "64k", readonly=True):
         try:
             r = fresh_run(mnt / "run")
-            msg = first_message(r.stderr)
+            msg = said(r)
             record("hydra.run.dir inside a read-only file system", r.returncode, msg,
                    "nothing written" if not (mnt / "run").exists() else "WRITTEN",
                    r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr)
             r = cli([*LQ, "iterations=4"], cwd=mnt)
-            msg = first_message(r.stderr)
+            msg = said(r)
             record("default outputs/ in a read-only working directory", r.returncode, msg,
                    "nothing written" if not any(mnt.iterdir()) else "WRITTEN",
                    r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr)
@@ -359,7 +372,7 @@ def disk_cases(out: Path, base: Path) -> None:
     blocker = out / "a_file"
     blocker.write_text("x")
     r = fresh_run(blocker / "run")
-    msg = first_message(r.stderr)
+    msg = said(r)
     record("hydra.run.dir under a regular file", r.returncode, msg, "file unchanged" if blocker.read_text() == "x" else "CHANGED",
            r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr)
 
@@ -380,7 +393,7 @@ def concurrent_cases(out: Path) -> None:
                             ([f"resume={run_dir}"], "resume=<that dir>"),
                             (["seed=5"], "another seed")):
             r = cli([*LQ, "iterations=100000", f"hydra.run.dir={run_dir}", *extra])
-            msg = first_message(r.stderr)
+            msg = said(r)
             same = snapshot(run_dir) == before
             record(f"second pireps-train into a running run's directory ({name})", r.returncode, msg,
                    "directory untouched" if same else "CHANGED",
@@ -389,7 +402,7 @@ def concurrent_cases(out: Path) -> None:
         first.send_signal(signal.SIGKILL)
         first.wait()
         r = cli([*LQ, "iterations=6", "checkpoint_every=3", f"hydra.run.dir={run_dir}"])
-        msg = r.stdout.splitlines()[0] if r.stdout else first_message(r.stderr)
+        msg = said(r)
         record("after the holder is killed (its .lock left on disk), the same command", r.returncode, msg,
                "resumed in place", r.returncode == 0)
     finally:

@@ -274,10 +274,18 @@ class Trainer:
             output_dir=str(self.output_dir),
             tensorboard_dir=str(self.logger.tensorboard_dir),
         )
-        try:  # on a full disk this may fail too: the error already raised says so
+        try:
             self.write_summary()
-        except OSError as err:
-            log.error("metrics.json could not be written: %s", err)
+        except OSError as err:  # a full disk: a short metrics.json may still fit
+            try:
+                self.summary["history_left_out"] = (
+                    f"metrics.json could not be written in full ({err.strerror}); the history "
+                    f"up to the checkpoint is in {CHECKPOINT_NAME}"
+                )
+                persistence.write_summary(self.output_dir, self.summary, [])
+                log.error("metrics.json written without its history: %s", err)
+            except OSError as err2:
+                log.error("metrics.json could not be written: %s", err2)
         try:
             self.logger.close()
         except OSError as err:

@@ -346,7 +346,8 @@ def write_summary(
 ) -> Path:
     """Atomically write metrics.json: ``summary``, the latest evaluation as ``final``, the history."""
     path = output_dir / METRICS_NAME
-    payload = {**summary, "final": latest_evaluation(history), "history": history}
+    final = latest_evaluation(history) or summary.get("final", {})
+    payload = {**summary, "final": final, "history": history}
     return write_atomically(path, json.dumps(_finite(payload), indent=1).encode())
 
 
