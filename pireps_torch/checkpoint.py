@@ -18,6 +18,7 @@ and ``load_state_dict(plain)`` (returns the restored state) on the state object.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import io
@@ -129,10 +130,8 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException as err:
-        try:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         if isinstance(err, OSError) and not err.filename:  # a failed write names no file
             raise OSError(err.errno, err.strerror, str(path)) from err
         raise
@@ -226,7 +225,9 @@ def state_from_plain(
         return {k: rebuild(sub.get(k), v, f"[{k!r}]") for k, v in plain.items()}
     if isinstance(plain, (list, tuple)):
         sub = list(template) if isinstance(template, (list, tuple)) else []
-        items = [rebuild(sub[i] if i < len(sub) else None, v, f"[{i}]") for i, v in enumerate(plain)]
+        items = [
+            rebuild(sub[i] if i < len(sub) else None, v, f"[{i}]") for i, v in enumerate(plain)
+        ]
         return type(plain)(items)
     if isinstance(plain, torch.Tensor):
         target = template.device if isinstance(template, torch.Tensor) else device
@@ -234,7 +235,9 @@ def state_from_plain(
     return plain
 
 
-def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike, *, map_location: str | torch.device = "cpu"
+) -> dict[str, Any]:
     """Load and validate a checkpoint with ``torch.load(..., weights_only=True)``.
 
     Args:
@@ -247,11 +250,15 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     if not zipfile.is_zipfile(path):
-        raise CheckpointError(f"checkpoint {path} could not be read: it is not a torch.save archive")
+        raise CheckpointError(
+            f"checkpoint {path} could not be read: it is not a torch.save archive"
+        )
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as err:
-        found = re.search(r"WeightsUnpickler error: ([^\n]*?)(?:\. Please|$)", str(err), re.MULTILINE)
+        found = re.search(
+            r"WeightsUnpickler error: ([^\n]*?)(?:\. Please|$)", str(err), re.MULTILINE
+        )
         what = found.group(1) if found else str(err).splitlines()[0][:200]
         raise CheckpointError(
             f"checkpoint {path} was refused: it holds a pickled object, not only tensors and plain "
@@ -261,19 +268,31 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     except Exception as err:  # truncated, not a torch file, …
         raise CheckpointError(f"checkpoint {path} could not be read: {err}") from err
     if not isinstance(payload, dict):
-        raise CheckpointError(f"checkpoint {path} holds a {type(payload).__name__}, expected a dict")
+        raise CheckpointError(
+            f"checkpoint {path} holds a {type(payload).__name__}, expected a dict"
+        )
     missing = [k for k in REQUIRED_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks the keys {missing}")
     if payload["format"] != FORMAT:
-        raise CheckpointError(f"checkpoint {path} has format {payload['format']!r}, expected {FORMAT!r}")
+        raise CheckpointError(
+            f"checkpoint {path} has format {payload['format']!r}, expected {FORMAT!r}"
+        )
     iteration = payload["iteration"]
     if isinstance(iteration, bool) or not isinstance(iteration, int) or iteration < 0:
-        raise CheckpointError(f"checkpoint {path}: iteration must be an integer >= 0, got {iteration!r}")
+        raise CheckpointError(
+            f"checkpoint {path}: iteration must be an integer >= 0, got {iteration!r}"
+        )
     if not isinstance(payload["policy_class"], str):
-        raise CheckpointError(f"checkpoint {path}: policy_class must be a class path, got {payload['policy_class']!r}")
-    if not isinstance(payload["policy_kwargs"], Mapping) or not all(isinstance(k, str) for k in payload["policy_kwargs"]):
-        raise CheckpointError(f"checkpoint {path}: policy_kwargs must be a dict of keyword arguments")
+        raise CheckpointError(
+            f"checkpoint {path}: policy_class must be a class path, got {payload['policy_class']!r}"
+        )
+    if not isinstance(payload["policy_kwargs"], Mapping) or not all(
+        isinstance(k, str) for k in payload["policy_kwargs"]
+    ):
+        raise CheckpointError(
+            f"checkpoint {path}: policy_kwargs must be a dict of keyword arguments"
+        )
     state = payload["policy_state"]
     if not isinstance(state, Mapping) or not all(
         isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
@@ -282,7 +301,9 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     return payload
 
 
-def check_policy_state(path: str | os.PathLike, policy: torch.nn.Module, state: Mapping[str, Any]) -> None:
+def check_policy_state(
+    path: str | os.PathLike, policy: torch.nn.Module, state: Mapping[str, Any]
+) -> None:
     """Refuse a policy state that does not fit ``policy`` before it is loaded into it.
 
     The entries must be the policy's own (names, shapes, dtypes of ``policy.state_dict()``),
@@ -297,7 +318,9 @@ def check_policy_state(path: str | os.PathLike, policy: torch.nn.Module, state: 
     where = f"checkpoint {path}: policy_state"
     if set(state) != set(own):
         missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
-        raise CheckpointError(f"{where} does not fit {class_path(policy)}: missing {missing}, unexpected {unexpected}")
+        raise CheckpointError(
+            f"{where} does not fit {class_path(policy)}: missing {missing}, unexpected {unexpected}"
+        )
     for name, value in state.items():
         expected = own[name]
         if value.shape != expected.shape or value.dtype != expected.dtype:
@@ -308,8 +331,14 @@ def check_policy_state(path: str | os.PathLike, policy: torch.nn.Module, state: 
         if value.is_floating_point() and not torch.isfinite(value).all():
             bad = int((~torch.isfinite(value)).sum())
             raise CheckpointError(f"{where}[{name!r}] has {bad} NaN/Inf entries")
-        if (name == "cov" or name.endswith("_cov") or name.endswith(".cov")) and value.dim() >= 2 and value.shape[-1] == value.shape[-2]:
-            if value.numel() and not torch.allclose(value, value.transpose(-1, -2), rtol=1e-6, atol=1e-12):
+        if (
+            (name == "cov" or name.endswith(("_cov", ".cov")))
+            and value.dim() >= 2
+            and value.shape[-1] == value.shape[-2]
+        ):
+            if value.numel() and not torch.allclose(
+                value, value.transpose(-1, -2), rtol=1e-6, atol=1e-12
+            ):
                 raise CheckpointError(f"{where}[{name!r}] is not symmetric")
             if value.numel() and bool((torch.linalg.cholesky_ex(value).info != 0).any()):
                 raise CheckpointError(f"{where}[{name!r}] is not positive definite")
@@ -352,7 +381,13 @@ def allowed_policy_classes(allowed: Iterable[type] = ()) -> dict[str, type]:
     the registered classes and ``allowed``."""
     from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy
 
-    classes = [LinearGaussianPolicy, MLPPolicy, MixturePolicy, *_REGISTERED_POLICIES.values(), *allowed]
+    classes = [
+        LinearGaussianPolicy,
+        MLPPolicy,
+        MixturePolicy,
+        *_REGISTERED_POLICIES.values(),
+        *allowed,
+    ]
     for cls in classes:
         if not (isinstance(cls, type) and issubclass(cls, torch.nn.Module)):
             raise TypeError(f"allowed takes nn.Module policy classes, got {cls!r}")
@@ -399,16 +434,22 @@ def load_policy(
     state = payload["policy_state"]
     kwargs = dict(payload["policy_kwargs"])
     # dtype and device from the first floating tensor (an integer counter must not decide them)
-    first = next((v for v in state.values() if isinstance(v, torch.Tensor) and v.is_floating_point()), None)
+    first = next(
+        (v for v in state.values() if isinstance(v, torch.Tensor) and v.is_floating_point()), None
+    )
     if first is not None:
         kwargs.update(dtype=first.dtype, device=first.device)
     try:
         policy = cls(**kwargs)
     except Exception as err:  # a user's class may raise anything for arguments it cannot take
-        raise CheckpointError(f"checkpoint {path}: {target} cannot be rebuilt from {kwargs}: {err}") from err
+        raise CheckpointError(
+            f"checkpoint {path}: {target} cannot be rebuilt from {kwargs}: {err}"
+        ) from err
     check_policy_state(path, policy, state)
     try:
         policy.load_state_dict(state)
     except (RuntimeError, KeyError, ValueError) as err:
-        raise CheckpointError(f"checkpoint {path}: the policy state does not fit {target}: {err}") from err
+        raise CheckpointError(
+            f"checkpoint {path}: the policy state does not fit {target}: {err}"
+        ) from err
     return policy

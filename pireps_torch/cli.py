@@ -6,8 +6,13 @@ instantiates the components and hands them to the plain-Python `Trainer`.
 Before Hydra creates a run directory, the `ValidateConfig` callback (``hydra.callbacks`` in
 ``conf/config.yaml``) builds every part of the run, and of every job of a multirun, and stops
 with exit code 2 on the first bad value: nothing is written for a config that cannot run.
-Exit codes: 0 done, 2 invalid configuration, 3 training failed on a numerical fault (the last
-good checkpoint is kept), 130 interrupted (Ctrl-C; ``resume=<run dir>`` continues). In a
+Any exception a check raises, of whatever type, ends there as exit code 2 (Hydra itself
+would only warn and run on). After the checks the callback locks the run directory
+(`pireps_torch.training.resources.hold_directory`): a directory another run holds, or one
+that is not writable, is refused before Hydra writes ``.hydra/``.
+Exit codes: 0 done, 2 invalid configuration (a value, the resume point, a busy or unwritable
+directory, not enough memory), 3 training failed on a numerical fault or a full disk (the
+last good checkpoint is kept), 130 interrupted (Ctrl-C; ``resume=<run dir>`` continues). In a
 multirun a failing job raises instead, so Hydra records it and goes on with the other jobs.
 """
 
@@ -37,7 +42,6 @@ from pireps_torch.compatibility import check_compatible
 from pireps_torch.tasks.base import resolve_dtype
 from pireps_torch.training import ProgressCallback, Trainer, TrainingFailed
 from pireps_torch.training.resources import directory_busy, hold_directory
-
 from pireps_torch.validation import (
     ConfigError,
     check_bool,
@@ -283,7 +287,7 @@ def _validate_or_exit(
             hold_directory(output_dir)
     except (ConfigError, CheckpointError) as err:
         _refuse(where, str(err))
-    except Exception as err:  # a check that failed in a way it does not name: still exit 2
+    except Exception as err:  # noqa: BLE001 - any failure of a check is exit 2, never a warning
         what = f"{output_dir}" if output_dir is not None else "config"
         _refuse(where, f"{what}: {type(err).__name__}: {err}")
 
@@ -324,14 +328,14 @@ class ValidateConfig(Callback):
     def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
         try:
             output_dir = Path(str(OmegaConf.select(config, "hydra.run.dir")))
-        except Exception as err:  # an interpolation that does not resolve
+        except Exception as err:  # noqa: BLE001 - an interpolation that does not resolve
             _refuse("", f"hydra.run.dir: {type(err).__name__}: {err}")
         _validate_or_exit(config, output_dir, hold=True)
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         try:
             self._check_sweep(config)
-        except Exception as err:  # composing a job failed: exit 2, not Hydra's warning
+        except Exception as err:  # noqa: BLE001 - composing a job failed: exit 2, not a warning
             _refuse("", f"the sweep: {type(err).__name__}: {err}")
 
     def _check_sweep(self, config: DictConfig) -> None:

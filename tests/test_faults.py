@@ -25,8 +25,12 @@ from pireps_torch.training import TrainingFailed, resources
 from pireps_torch.validation import ConfigError
 
 LQ = (
-    "task=linear_quadratic", "task.horizon=12", "algorithm.num_samples=48", "eval_samples=16",
-    "eval_every=3", "progress=false",
+    "task=linear_quadratic",
+    "task.horizon=12",
+    "algorithm.num_samples=48",
+    "eval_samples=16",
+    "eval_every=3",
+    "progress=false",
 )
 
 
@@ -52,7 +56,9 @@ def _callback(capsys, *overrides: str) -> tuple[int, str]:
 def _files(path: Path) -> dict[str, bytes] | None:
     if not path.exists():
         return None
-    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +72,9 @@ def checkpointed(tmp_path_factory) -> Path:
 # ---- validation cannot be skipped ---------------------------------------------------------
 
 
-def test_an_unexpected_exception_in_a_check_exits_2_before_any_directory(tmp_path, capsys, monkeypatch):
+def test_an_unexpected_exception_in_a_check_exits_2_before_any_directory(
+    tmp_path, capsys, monkeypatch
+):
     def broken(**parts):
         raise RuntimeError("a check that fails in a way nobody foresaw")
 
@@ -111,19 +119,55 @@ def _scale_cov(factor: float):
 TAMPERED = {
     "negative iteration": (_set("iteration", -4), "iteration must be an integer >= 0, got -4"),
     "fractional iteration": (_set("iteration", 1.5), "iteration must be an integer >= 0"),
-    "config removed": (lambda p: p.pop("config"), "config must be the settings the run was made with"),
+    "config removed": (
+        lambda p: p.pop("config"),
+        "config must be the settings the run was made with",
+    ),
     "config not a mapping": (_set("config", "x"), "config must be the settings"),
-    "NaN gain": (lambda p: p["policy_state"]["gain"].view(-1)[0].fill_(float("nan")), r"policy_state\['gain'\] has 1 NaN/Inf"),
-    "Inf covariance": (lambda p: p["policy_state"]["cov"].view(-1)[0].fill_(float("inf")), r"policy_state\['cov'\] has 1 NaN/Inf"),
-    "covariance not positive definite": (_scale_cov(-1.0), r"policy_state\['cov'\] is not positive definite"),
-    "gain of another shape": (lambda p: p["policy_state"].__setitem__("gain", torch.zeros(2, 1, 1, dtype=torch.float64)), r"policy_state\['gain'\] is torch.float64 of shape \(2, 1, 1\)"),
-    "gain of another dtype": (lambda p: p["policy_state"].__setitem__("gain", p["policy_state"]["gain"].float()), r"policy_state\['gain'\] is torch.float32"),
-    "rng state truncated": (lambda p: p["rng"].__setitem__("train", p["rng"]["train"][:10]), r"rng\['train'\] must be a generator state"),
-    "rng state not a tensor": (lambda p: p["rng"].__setitem__("eval", 3), r"rng\['eval'\] must be a generator state"),
-    "history with a gap": (lambda p: p["history"].pop(2), "history must have one row per iteration 0 … 6"),
-    "history value not a number": (lambda p: p["history"][1].__setitem__("train/return", "x"), "history row 1: 'train/return' must be a number"),
-    "algorithm state of other fields": (_set("algorithm_state", {"bogus": 1}), "algorithm_state cannot be restored"),
-    "algorithm state NaN": (_set("algorithm_state", {"dual_fallbacks": float("nan")}), "algorithm_state.* holds nan"),
+    "NaN gain": (
+        lambda p: p["policy_state"]["gain"].view(-1)[0].fill_(float("nan")),
+        r"policy_state\['gain'\] has 1 NaN/Inf",
+    ),
+    "Inf covariance": (
+        lambda p: p["policy_state"]["cov"].view(-1)[0].fill_(float("inf")),
+        r"policy_state\['cov'\] has 1 NaN/Inf",
+    ),
+    "covariance not positive definite": (
+        _scale_cov(-1.0),
+        r"policy_state\['cov'\] is not positive definite",
+    ),
+    "gain of another shape": (
+        lambda p: p["policy_state"].__setitem__("gain", torch.zeros(2, 1, 1, dtype=torch.float64)),
+        r"policy_state\['gain'\] is torch.float64 of shape \(2, 1, 1\)",
+    ),
+    "gain of another dtype": (
+        lambda p: p["policy_state"].__setitem__("gain", p["policy_state"]["gain"].float()),
+        r"policy_state\['gain'\] is torch.float32",
+    ),
+    "rng state truncated": (
+        lambda p: p["rng"].__setitem__("train", p["rng"]["train"][:10]),
+        r"rng\['train'\] must be a generator state",
+    ),
+    "rng state not a tensor": (
+        lambda p: p["rng"].__setitem__("eval", 3),
+        r"rng\['eval'\] must be a generator state",
+    ),
+    "history with a gap": (
+        lambda p: p["history"].pop(2),
+        "history must have one row per iteration 0 … 6",
+    ),
+    "history value not a number": (
+        lambda p: p["history"][1].__setitem__("train/return", "x"),
+        "history row 1: 'train/return' must be a number",
+    ),
+    "algorithm state of other fields": (
+        _set("algorithm_state", {"bogus": 1}),
+        "algorithm_state cannot be restored",
+    ),
+    "algorithm state NaN": (
+        _set("algorithm_state", {"dual_fallbacks": float("nan")}),
+        "algorithm_state.* holds nan",
+    ),
     "elapsed time negative": (_set("elapsed_s", -1.0), "elapsed_s must be a finite number >= 0"),
 }
 
@@ -142,7 +186,9 @@ def test_every_field_of_a_checkpoint_is_checked_on_resume(checkpointed, tmp_path
     assert _files(run_dir) == before
 
 
-@pytest.mark.parametrize("name", ["NaN gain", "covariance not positive definite", "gain of another dtype"])
+@pytest.mark.parametrize(
+    "name", ["NaN gain", "covariance not positive definite", "gain of another dtype"]
+)
 def test_load_policy_checks_the_policy_state(checkpointed, tmp_path, name):
     change, message = TAMPERED[name]
     payload = load_checkpoint(checkpointed)
@@ -153,7 +199,9 @@ def test_load_policy_checks_the_policy_state(checkpointed, tmp_path, name):
 
 
 def test_a_sound_checkpoint_still_resumes(checkpointed, tmp_path):
-    trainer = make_trainer(compose_config(*LQ, "iterations=6", f"resume={checkpointed}"), tmp_path / "b")
+    trainer = make_trainer(
+        compose_config(*LQ, "iterations=6", f"resume={checkpointed}"), tmp_path / "b"
+    )
     trainer.check()
     assert trainer.policy.gain.isfinite().all()
 
@@ -173,7 +221,9 @@ HOLDER = textwrap.dedent(
 
 def test_a_second_run_into_a_busy_directory_exits_2_and_touches_nothing(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(run_dir)], stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(run_dir)], stdout=subprocess.PIPE, text=True
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         before = _files(run_dir)
@@ -203,15 +253,21 @@ def test_atomic_writes_use_a_temp_file_of_their_own_and_leave_none(tmp_path, mon
     monkeypatch.setattr(os, "replace", spy)
     write_atomically(target, b"1")
     write_atomically(target, b"2")
-    assert len(set(names)) == 2 and all(n.startswith("f.json.") and n.endswith(".tmp") for n in names)
+    assert len(set(names)) == 2 and all(
+        n.startswith("f.json.") and n.endswith(".tmp") for n in names
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json"]
 
 
 # ---- out of resources ------------------------------------------------------------------------
 
 
-def test_a_run_that_cannot_fit_in_memory_is_refused_with_the_estimate(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(resources, "available_bytes", lambda device: (10**9, "MemAvailable in /proc/meminfo"))
+def test_a_run_that_cannot_fit_in_memory_is_refused_with_the_estimate(
+    tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setattr(
+        resources, "available_bytes", lambda device: (10**9, "MemAvailable in /proc/meminfo")
+    )
     run_dir = tmp_path / "run"
     code, err = _callback(capsys, *LQ, "algorithm.num_samples=10000000", f"hydra.run.dir={run_dir}")
     need = resources.iteration_bytes(
@@ -251,7 +307,10 @@ def test_a_full_disk_keeps_the_last_good_checkpoint_and_says_so(tmp_path, monkey
 
     monkeypatch.setattr(os, "fsync", fsync)
     trainer = make_trainer(compose_config(*LQ, "iterations=9", "checkpoint_every=3"), run_dir)
-    with pytest.raises(TrainingFailed, match=r"^disk full writing .*checkpoint.pt.*\(No space left on device\).*the last good checkpoint, of iteration 3, is kept"):
+    with pytest.raises(
+        TrainingFailed,
+        match=r"^disk full writing .*checkpoint.pt.*\(No space left on device\).*the last good checkpoint, of iteration 3, is kept",
+    ):
         trainer.run(callback=fill_disk)
     assert load_checkpoint(run_dir)["iteration"] == 3
     metrics = json.loads((run_dir / "metrics.json").read_text())

@@ -35,16 +35,20 @@ from pireps_torch.checkpoint import (
     state_from_plain,
     state_to_plain,
 )
-from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.cli import ValidateConfig, make_trainer, validate
+from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.trainer import TrainingFailed
 from pireps_torch.validation import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent
 LQ = (
-    "task=linear_quadratic", "task.horizon=12", "algorithm.num_samples=48", "eval_samples=16",
-    "eval_every=3", "progress=false",
+    "task=linear_quadratic",
+    "task.horizon=12",
+    "algorithm.num_samples=48",
+    "eval_samples=16",
+    "eval_every=3",
+    "progress=false",
 )
 EXPLODING = f"policy._target_={__name__.rpartition('.')[2]}.ExplodingPolicy"
 
@@ -79,7 +83,6 @@ def _one_math_thread():
     torch.set_num_threads(before)
 
 
-
 def _env() -> dict[str, str]:
     # One math thread, as in this module (_one_math_thread): in-process and subprocess runs
     # then agree bit for bit.
@@ -89,7 +92,9 @@ def _env() -> dict[str, str]:
 
 def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     cmd = [sys.executable, "-m", "pireps_torch.cli", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
+    return subprocess.run(
+        cmd, capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT
+    )
 
 
 def _policy_state(run_dir: Path) -> dict[str, torch.Tensor]:
@@ -121,7 +126,9 @@ def test_a_bad_job_stops_a_multirun_before_any_job_starts(tmp_path, capsys):
     sweep = tmp_path / "sweep"
     overrides = [f"hydra.sweep.dir={sweep}", *LQ, "seed=0,1", "algorithm.kl_bound=0.5,-1"]
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        cfg = GlobalHydra.instance().hydra.compose_config("config", overrides, run_mode=RunMode.MULTIRUN)
+        cfg = GlobalHydra.instance().hydra.compose_config(
+            "config", overrides, run_mode=RunMode.MULTIRUN
+        )
         with pytest.raises(SystemExit) as info:
             ValidateConfig().on_multirun_start(config=cfg, config_name="config")
     assert info.value.code == 2
@@ -151,8 +158,14 @@ def _checkpointed_run(tmp_path: Path, *overrides: str) -> Path:
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        (("resume=/nonexistent/run",), "resume='/nonexistent/run': no such run directory or checkpoint"),
-        (("algorithm.kl_bound=0.5",), "was made with other settings (algorithm.kl_bound: 0.9 -> 0.5)"),
+        (
+            ("resume=/nonexistent/run",),
+            "resume='/nonexistent/run': no such run directory or checkpoint",
+        ),
+        (
+            ("algorithm.kl_bound=0.5",),
+            "was made with other settings (algorithm.kl_bound: 0.9 -> 0.5)",
+        ),
         (("seed=4",), "was made with other settings (seed: 0 -> 4)"),
         (("iterations=2",), "iterations=2 but"),
         (("resume=null",), "already holds checkpoint.pt of an earlier run"),
@@ -188,11 +201,16 @@ def _damage(policy: LinearGaussianPolicy, fault: str) -> None:
 @pytest.mark.parametrize(
     ("fault", "message"),
     [
-        ("gain", "iteration 3 failed in the rollout: rollout produced NaN/Inf states first at step"),
+        (
+            "gain",
+            "iteration 3 failed in the rollout: rollout produced NaN/Inf states first at step",
+        ),
         ("covariance", "iteration 3 failed in the rollout: linalg.cholesky"),
     ],
 )
-def test_a_diverging_rollout_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, fault, message):
+def test_a_diverging_rollout_stops_the_run_and_keeps_the_last_good_checkpoint(
+    tmp_path, fault, message
+):
     trainer = make_trainer(_compose(*LQ, "iterations=6", "checkpoint_every=1"), tmp_path)
     good = {}
 
@@ -217,10 +235,20 @@ def test_a_diverging_rollout_stops_the_run_and_keeps_the_last_good_checkpoint(tm
 
 def test_a_non_finite_update_never_overwrites_the_checkpoint(tmp_path):
     """The failing iteration is a checkpoint iteration: its checkpoint must not be written."""
-    cfg = _compose(*LQ, "iterations=6", "checkpoint_every=1", EXPLODING, "+policy.explode_at=3", "+policy.fault=non_finite")
+    cfg = _compose(
+        *LQ,
+        "iterations=6",
+        "checkpoint_every=1",
+        EXPLODING,
+        "+policy.explode_at=3",
+        "+policy.fault=non_finite",
+    )
     with pytest.raises(TrainingFailed) as info:
         make_trainer(cfg, tmp_path).run()
-    assert "iteration 3 failed in the update: the update left a non-finite policy (gain: 24 non-finite)" in str(info.value)
+    assert (
+        "iteration 3 failed in the update: the update left a non-finite policy (gain: 24 non-finite)"
+        in str(info.value)
+    )
     kept = load_checkpoint(tmp_path)
     assert kept["iteration"] == 2
     assert all(torch.isfinite(v).all() for v in kept["policy_state"].values())
@@ -230,15 +258,22 @@ def test_rewards_that_overflow_are_caught_before_the_first_update(tmp_path):
     cfg = _compose(*LQ, "iterations=2", "task.position_cost=1e308", "task.initial_position=3.0")
     with pytest.raises(TrainingFailed) as info:
         make_trainer(cfg, tmp_path).run()
-    assert "iteration 0 failed in the evaluation: the evaluation's figures are not finite" in str(info.value)
+    assert "iteration 0 failed in the evaluation: the evaluation's figures are not finite" in str(
+        info.value
+    )
     assert "no checkpoint had been written yet" in str(info.value)
     assert not (tmp_path / "checkpoint.pt").exists()
 
 
 def test_a_fault_on_the_command_line_exits_3_with_the_iteration(tmp_path):
     result = _cli(
-        f"hydra.run.dir={tmp_path}", *LQ, "iterations=6", "eval_every=5", "checkpoint_every=2",
-        EXPLODING, "+policy.explode_at=3",
+        f"hydra.run.dir={tmp_path}",
+        *LQ,
+        "iterations=6",
+        "eval_every=5",
+        "checkpoint_every=2",
+        EXPLODING,
+        "+policy.explode_at=3",
     )
     assert result.returncode == 3, result.stderr
     assert (
@@ -289,8 +324,17 @@ def test_a_run_killed_with_sigkill_resumes_to_the_same_final_policy(tmp_path):
     run_dir = tmp_path / "killed"
     # The run to kill is told to go on far longer, so a loaded machine that lets it run on
     # before the kill lands cannot let it finish; `iterations` may change on resume.
-    cmd = [sys.executable, "-m", "pireps_torch.cli", f"hydra.run.dir={run_dir}", *overrides, "iterations=100000"]
-    proc = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cmd = [
+        sys.executable,
+        "-m",
+        "pireps_torch.cli",
+        f"hydra.run.dir={run_dir}",
+        *overrides,
+        "iterations=100000",
+    ]
+    proc = subprocess.Popen(
+        cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
         deadline = time.monotonic() + 120
         while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None:
@@ -345,17 +389,27 @@ class _Custom:
 
 def test_algorithm_state_round_trips_through_plain_values(tmp_path):
     state = _State(
-        step=7, inner=_Inner(torch.arange(3.0), "y"),
-        named=_NamedState(2, [torch.ones(2), torch.zeros(1)]), extra={"a": [1, 2.5, None]},
+        step=7,
+        inner=_Inner(torch.arange(3.0), "y"),
+        named=_NamedState(2, [torch.ones(2), torch.zeros(1)]),
+        extra={"a": [1, 2.5, None]},
     )
     plain = state_to_plain(state)
-    save_checkpoint(tmp_path / "c.pt", policy=LinearGaussianPolicy(horizon=1, state_dim=1, action_dim=1),
-                    iteration=0, extra={"algorithm_state": plain})
+    save_checkpoint(
+        tmp_path / "c.pt",
+        policy=LinearGaussianPolicy(horizon=1, state_dim=1, action_dim=1),
+        iteration=0,
+        extra={"algorithm_state": plain},
+    )
     loaded = load_checkpoint(tmp_path / "c.pt")["algorithm_state"]  # weights_only=True
     template = _State(0, _Inner(torch.zeros(3)), _NamedState(0, []), {})
     restored = state_from_plain(template, loaded)
     assert isinstance(restored, _State) and isinstance(restored.named, _NamedState)
-    assert restored.step == 7 and restored.inner.label == "y" and restored.extra == {"a": [1, 2.5, None]}
+    assert (
+        restored.step == 7
+        and restored.inner.label == "y"
+        and restored.extra == {"a": [1, 2.5, None]}
+    )
     assert torch.equal(restored.inner.mean, state.inner.mean)
     assert [b.tolist() for b in restored.named.buffers] == [[1.0, 1.0], [0.0]]
     assert state_from_plain(_Custom(), state_to_plain(_Custom(3.5))).value == 3.5
@@ -368,8 +422,9 @@ def test_a_state_a_checkpoint_cannot_hold_fails_before_anything_is_written(tmp_p
         trainer.run()
     assert not (tmp_path / "run").exists()
     with pytest.raises(CheckpointError, match="which a safe checkpoint cannot hold"):
-        save_checkpoint(tmp_path / "x.pt", policy=trainer.policy, iteration=0,
-                        extra={"bad": {1, 2}})
+        save_checkpoint(
+            tmp_path / "x.pt", policy=trainer.policy, iteration=0, extra={"bad": {1, 2}}
+        )
     assert not (tmp_path / "x.pt").exists()
 
 
@@ -395,7 +450,7 @@ def test_a_checkpoint_with_a_pickled_object_is_refused_and_runs_nothing(tmp_path
 
     with pytest.raises(CheckpointError, match="was refused: it holds a pickled object"):
         load_checkpoint(run_dir)
-    with pytest.raises(ConfigError, match="resume: checkpoint .* was refused"):
+    with pytest.raises(ConfigError, match=r"resume: checkpoint .* was refused"):
         validate(_compose(*LQ, "iterations=3"), run_dir)  # resume=auto finds it
     assert not marker.exists()
     torch.load(run_dir / "checkpoint.pt", weights_only=False)  # what an unsafe load would do
@@ -406,7 +461,9 @@ def test_a_checkpoint_with_a_pickled_object_is_refused_and_runs_nothing(tmp_path
 
 
 def _summarize_module():
-    spec = importlib.util.spec_from_file_location("summarize_sweep", ROOT / "tools" / "summarize_sweep.py")
+    spec = importlib.util.spec_from_file_location(
+        "summarize_sweep", ROOT / "tools" / "summarize_sweep.py"
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -417,8 +474,16 @@ def joblib_sweep(tmp_path_factory):
     """Two jobs in parallel with hydra-joblib-launcher; job 1 diverges at iteration 4."""
     sweep = tmp_path_factory.mktemp("sweep") / "multirun"
     result = _cli(
-        "--multirun", "hydra/launcher=parallel", "hydra.launcher.n_jobs=2", f"hydra.sweep.dir={sweep}",
-        *LQ, "iterations=6", "eval_every=5", "checkpoint_every=2", EXPLODING, "+policy.explode_at=0,3",
+        "--multirun",
+        "hydra/launcher=parallel",
+        "hydra.launcher.n_jobs=2",
+        f"hydra.sweep.dir={sweep}",
+        *LQ,
+        "iterations=6",
+        "eval_every=5",
+        "checkpoint_every=2",
+        EXPLODING,
+        "+policy.explode_at=0,3",
     )
     return sweep, result
 
@@ -464,7 +529,10 @@ def test_the_sweep_summary_marks_failed_and_broken_jobs(joblib_sweep, tmp_path, 
     table = capsys.readouterr().out
     lines = table.splitlines()
     assert lines[0].split("|")[1:4] == [" job ", " policy.explode_at ", " status     "]
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]] for line in lines[2:6]}
+    rows = {
+        line.split("|")[1].strip(): [c.strip() for c in line.split("|")[1:-1]]
+        for line in lines[2:6]
+    }
     assert rows["0"][1:4] == ["0", "completed", "6/6"]
     assert rows["1"][1:4] == ["3", "failed", "3/6"]
     assert "iteration 4 failed in the rollout" in rows["1"][-1]
@@ -484,7 +552,9 @@ def test_the_slurm_launcher_requeues_the_same_job_which_resumes():
     from hydra.utils import instantiate
 
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["hydra/launcher=slurm"], return_hydra_config=True)
+        cfg = compose(
+            config_name="config", overrides=["hydra/launcher=slurm"], return_hydra_config=True
+        )
     launcher = instantiate(cfg.hydra.launcher)
     assert type(launcher).__name__ == "SlurmLauncher"
     assert launcher.params["max_num_timeout"] > 0 and launcher.params["signal_delay_s"] > 0
@@ -494,7 +564,9 @@ def test_the_slurm_launcher_requeues_the_same_job_which_resumes():
     assert resubmission.function is launcher and resubmission.args == args
     assert cfg.resume == "auto"
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        parallel = compose(config_name="config", overrides=["hydra/launcher=parallel"], return_hydra_config=True)
+        parallel = compose(
+            config_name="config", overrides=["hydra/launcher=parallel"], return_hydra_config=True
+        )
     assert parallel.hydra.launcher._target_.endswith("JoblibLauncher")
 
 
@@ -509,16 +581,30 @@ def test_a_timeout_signal_requeues_the_job_which_resumes(tmp_path, request):
     overrides = (*LQ, "iterations=150", "checkpoint_every=10", "eval_every=50")
     make_trainer(_compose(*overrides, "seed=0"), tmp_path / "reference").run()
     sweep = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "pireps_torch.cli", "--multirun", "hydra/launcher=submitit_local",
-           f"hydra.sweep.dir={sweep}", *overrides, "seed=0"]
-    proc = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cmd = [
+        sys.executable,
+        "-m",
+        "pireps_torch.cli",
+        "--multirun",
+        "hydra/launcher=submitit_local",
+        f"hydra.sweep.dir={sweep}",
+        *overrides,
+        "seed=0",
+    ]
+    proc = subprocess.Popen(
+        cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     while not (sweep / "0" / "checkpoint.pt").exists():
         assert proc.poll() is None
         time.sleep(0.02)
     table = subprocess.run(["ps", "-eo", "pid,ppid,args"], capture_output=True, text=True).stdout
     rows = [line.split(None, 2) for line in table.splitlines()[1:]]
     controllers = {int(pid) for pid, ppid, _ in rows if int(ppid) == proc.pid}
-    task = [int(pid) for pid, ppid, cmdline in rows if int(ppid) in controllers and "submitit.core._submit" in cmdline]
+    task = [
+        int(pid)
+        for pid, ppid, cmdline in rows
+        if int(ppid) in controllers and "submitit.core._submit" in cmdline
+    ]
     os.kill(task[0], signal.SIGUSR2)
     assert proc.wait(timeout=300) == 0
     metrics = json.loads((sweep / "0" / "metrics.json").read_text())

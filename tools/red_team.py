@@ -32,8 +32,12 @@ from pathlib import Path
 import torch
 
 LQ = [
-    "task=linear_quadratic", "task.horizon=12", "algorithm.num_samples=48", "eval_samples=16",
-    "eval_every=3", "progress=false",
+    "task=linear_quadratic",
+    "task.horizon=12",
+    "algorithm.num_samples=48",
+    "eval_samples=16",
+    "eval_every=3",
+    "progress=false",
 ]
 ROWS: list[dict] = []
 
@@ -44,7 +48,8 @@ def snapshot(path: Path) -> dict[str, str] | None:
         return None
     return {
         str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()[:12]
-        for p in sorted(path.rglob("*")) if p.is_file()
+        for p in sorted(path.rglob("*"))
+        if p.is_file()
     }
 
 
@@ -61,7 +66,13 @@ def said(r: subprocess.CompletedProcess) -> str:
 def first_message(stderr: str) -> str:
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
     for ln in lines:
-        keys = ("invalid configuration", "training failed", "Traceback", "finished", "nothing to do")
+        keys = (
+            "invalid configuration",
+            "training failed",
+            "Traceback",
+            "finished",
+            "nothing to do",
+        )
         if any(k in ln for k in keys):
             return re.sub(r"^\[[^]]*\]\[[^]]*\]\[[^]]*\] - ", "", ln).strip()
     return lines[-1].strip() if lines else ""
@@ -78,7 +89,7 @@ def validate_in_process(overrides: list[str]) -> tuple[int, str]:
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
         try:
             cfg = compose(config_name="config", overrides=overrides, return_hydra_config=True)
-        except Exception as e:  # Hydra refuses the command line itself: exit 1, its message
+        except Exception as e:  # noqa: BLE001 - Hydra refuses the command line itself: exit 1, its message
             return 1, f"{type(e).__name__}: {e}"
         from hydra.core.hydra_config import HydraConfig
 
@@ -89,7 +100,7 @@ def validate_in_process(overrides: list[str]) -> tuple[int, str]:
                 ValidateConfig().on_run_start(config=cfg)
             except SystemExit as e:
                 code = int(e.code)
-            except Exception as e:  # Hydra would turn this into a warning and run on
+            except Exception as e:  # noqa: BLE001 - Hydra would turn this into a warning and run on
                 return -1, f"Traceback: {type(e).__name__}: {e}"
         if code == 0:
             release_directory(str(cfg.hydra.run.dir))
@@ -99,15 +110,23 @@ def validate_in_process(overrides: list[str]) -> tuple[int, str]:
 def cli(args: list[str], timeout: float = 600, **kw) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     return subprocess.run(
-        [sys.executable, "-m", "pireps_torch.cli", *args], capture_output=True, text=True,
-        timeout=timeout, env=env, **kw,
+        [sys.executable, "-m", "pireps_torch.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+        **kw,
     )
 
 
 def config_case(out: Path, name: str, overrides: list[str], expect: int = 2) -> None:
     run_dir = out / "config" / name
-    base = [o for o in LQ if not (o.startswith("algorithm.") and "algorithm=" in " ".join(overrides))]
-    rc, stderr = validate_in_process([*base, "iterations=4", f"hydra.run.dir={run_dir}", *overrides])
+    base = [
+        o for o in LQ if not (o.startswith("algorithm.") and "algorithm=" in " ".join(overrides))
+    ]
+    rc, stderr = validate_in_process(
+        [*base, "iterations=4", f"hydra.run.dir={run_dir}", *overrides]
+    )
     msg = first_message(stderr)
     created = run_dir.exists()
     kept = "no directory created" if not created else "directory created"
@@ -116,7 +135,12 @@ def config_case(out: Path, name: str, overrides: list[str], expect: int = 2) -> 
 
 
 def tamper_case(
-    out: Path, base: Path, name: str, change: Callable[[dict], None], *, iterations: int = 8,
+    out: Path,
+    base: Path,
+    name: str,
+    change: Callable[[dict], None],
+    *,
+    iterations: int = 8,
     raw: Callable[[Path], None] | None = None,
 ) -> None:
     run_dir = out / "ckpt" / re.sub(r"[^\w.-]+", "_", name)
@@ -142,8 +166,13 @@ def tamper_case(
             load_policy(run_dir)
             record(f"load_policy, checkpoint: {name}", 0, "loaded", "-", False)
         except CheckpointError as e:
-            record(f"load_policy, checkpoint: {name}", "CheckpointError", str(e), "-",
-                   str(path) in str(e))
+            record(
+                f"load_policy, checkpoint: {name}",
+                "CheckpointError",
+                str(e),
+                "-",
+                str(path) in str(e),
+            )
 
 
 def set_in(key: str, value):
@@ -153,6 +182,7 @@ def set_in(key: str, value):
         for k in parents:
             node = node[k]
         node[last] = value
+
     return change
 
 
@@ -163,6 +193,7 @@ def delete(key: str):
         for k in parents:
             node = node[k]
         del node[last]
+
     return change
 
 
@@ -172,6 +203,7 @@ def checkpoint_cases(out: Path, base: Path) -> None:
             c = p["policy_state"]["cov"].clone()
             fn(c)
             p["policy_state"]["cov"] = c
+
         return change
 
     cases = {
@@ -195,12 +227,24 @@ def checkpoint_cases(out: Path, base: Path) -> None:
         "policy_state cov Inf": cov(lambda c: c.__setitem__((3, 0, 0), float("inf"))),
         "policy_state cov negative definite": cov(lambda c: c.mul_(-1)),
         "policy_state cov singular": cov(lambda c: c.zero_()),
-        "policy_state cov asymmetric": cov(lambda c: c[..., 0, -1].add_(0.5) if c.shape[-1] > 1 else c.mul_(-1)),
-        "policy_state gain NaN": lambda p: p["policy_state"]["gain"].view(-1)[0].fill_(float("nan")),
-        "policy_state gain wrong shape": lambda p: p["policy_state"].__setitem__("gain", torch.zeros(3, 1, 1, dtype=torch.float64)),
-        "policy_state gain float32": lambda p: p["policy_state"].__setitem__("gain", p["policy_state"]["gain"].float()),
-        "policy_state gain int64": lambda p: p["policy_state"].__setitem__("gain", p["policy_state"]["gain"].long()),
-        "policy_state an extra entry": lambda p: p["policy_state"].__setitem__("evil", torch.zeros(1)),
+        "policy_state cov asymmetric": cov(
+            lambda c: c[..., 0, -1].add_(0.5) if c.shape[-1] > 1 else c.mul_(-1)
+        ),
+        "policy_state gain NaN": lambda p: (
+            p["policy_state"]["gain"].view(-1)[0].fill_(float("nan"))
+        ),
+        "policy_state gain wrong shape": lambda p: p["policy_state"].__setitem__(
+            "gain", torch.zeros(3, 1, 1, dtype=torch.float64)
+        ),
+        "policy_state gain float32": lambda p: p["policy_state"].__setitem__(
+            "gain", p["policy_state"]["gain"].float()
+        ),
+        "policy_state gain int64": lambda p: p["policy_state"].__setitem__(
+            "gain", p["policy_state"]["gain"].long()
+        ),
+        "policy_state an extra entry": lambda p: p["policy_state"].__setitem__(
+            "evil", torch.zeros(1)
+        ),
         "policy_state offset missing": lambda p: p["policy_state"].pop("offset"),
         "rng removed": delete("rng"),
         "rng a string": set_in("rng", "seed"),
@@ -246,23 +290,42 @@ def checkpoint_cases(out: Path, base: Path) -> None:
 
 def config_cases(out: Path) -> None:
     cases = {
-        "kl_neg": ["algorithm.kl_bound=-1"], "kl_nan": ["algorithm.kl_bound=nan"],
-        "kl_inf": ["algorithm.kl_bound=inf"], "kl_str": ["algorithm.kl_bound=abc"],
-        "n0": ["algorithm.num_samples=0"], "n1": ["algorithm.num_samples=1"],
-        "nfloat": ["algorithm.num_samples=1.5"], "nneg": ["algorithm.num_samples=-3"],
-        "nhuge": ["algorithm.num_samples=1000000000"], "evhuge": ["eval_samples=10000000000"],
+        "kl_neg": ["algorithm.kl_bound=-1"],
+        "kl_nan": ["algorithm.kl_bound=nan"],
+        "kl_inf": ["algorithm.kl_bound=inf"],
+        "kl_str": ["algorithm.kl_bound=abc"],
+        "n0": ["algorithm.num_samples=0"],
+        "n1": ["algorithm.num_samples=1"],
+        "nfloat": ["algorithm.num_samples=1.5"],
+        "nneg": ["algorithm.num_samples=-3"],
+        "nhuge": ["algorithm.num_samples=1000000000"],
+        "evhuge": ["eval_samples=10000000000"],
         "mbhuge": ["algorithm=pireps_model_based", "algorithm.pireps.num_samples=2000000000"],
-        "it0": ["iterations=0"], "itneg": ["iterations=-1"], "itfloat": ["iterations=1.5"],
-        "itbool": ["iterations=true"], "ev0": ["eval_every=0"], "es0": ["eval_samples=0"],
-        "ck0": ["checkpoint_every=0"], "seedneg": ["seed=-1"], "seedfloat": ["seed=1.5"],
-        "progress": ["progress=maybe"], "dtype": ["dtype=float16"], "cuda": ["device=cuda"],
-        "tpu": ["device=tpu"], "h0": ["task.horizon=0"], "dt": ["task.dt=-1"],
-        "unknown": ["+algorithm.klbound=0.5"], "target": ["algorithm._target_=nope.Nope"],
-        "ossystem": ["policy._target_=os.system"], "phorizon": ["+policy.horizon=5"],
+        "it0": ["iterations=0"],
+        "itneg": ["iterations=-1"],
+        "itfloat": ["iterations=1.5"],
+        "itbool": ["iterations=true"],
+        "ev0": ["eval_every=0"],
+        "es0": ["eval_samples=0"],
+        "ck0": ["checkpoint_every=0"],
+        "seedneg": ["seed=-1"],
+        "seedfloat": ["seed=1.5"],
+        "progress": ["progress=maybe"],
+        "dtype": ["dtype=float16"],
+        "cuda": ["device=cuda"],
+        "tpu": ["device=tpu"],
+        "h0": ["task.horizon=0"],
+        "dt": ["task.dt=-1"],
+        "unknown": ["+algorithm.klbound=0.5"],
+        "target": ["algorithm._target_=nope.Nope"],
+        "ossystem": ["policy._target_=os.system"],
+        "phorizon": ["+policy.horizon=5"],
         "openloop": ["algorithm=pi2_open_loop", "policy=linear_gaussian"],
-        "weighting": ["algorithm.weighting=bogus"], "resume_empty": ["resume=''"],
+        "weighting": ["algorithm.weighting=bogus"],
+        "resume_empty": ["resume=''"],
         "resume_missing": ["resume=/nonexistent/run"],
-        "policy_dtype": ["++policy.dtype=float32"], "hugehorizon": ["task.horizon=100000000"],
+        "policy_dtype": ["++policy.dtype=float32"],
+        "hugehorizon": ["task.horizon=100000000"],
     }
     for name, overrides in cases.items():
         config_case(out, name, overrides, expect=2)
@@ -278,7 +341,10 @@ def reference_policy(out: Path) -> dict:
     from pireps_torch.cli import make_trainer
 
     with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
-        cfg = compose(config_name="config", overrides=[*LQ, "iterations=30", "checkpoint_every=3", "eval_every=10"])
+        cfg = compose(
+            config_name="config",
+            overrides=[*LQ, "iterations=30", "checkpoint_every=3", "eval_every=10"],
+        )
     make_trainer(cfg, out / "reference").run()
     return torch.load(out / "reference" / "checkpoint.pt", weights_only=True)["policy_state"]
 
@@ -290,8 +356,17 @@ def kill_cases(out: Path, reference: dict, count: int, seed: int) -> None:
     for k in range(count):
         run_dir = out / "kill" / str(k)
         proc = subprocess.Popen(
-            [sys.executable, "-m", "pireps_torch.cli", *overrides, "iterations=30",
-             f"hydra.run.dir={run_dir}"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            [
+                sys.executable,
+                "-m",
+                "pireps_torch.cli",
+                *overrides,
+                "iterations=30",
+                f"hydra.run.dir={run_dir}",
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
         )
         # a random moment: before the directory exists, while writing, between checkpoints
         while not (run_dir / ".lock").exists() and proc.poll() is None:
@@ -299,7 +374,11 @@ def kill_cases(out: Path, reference: dict, count: int, seed: int) -> None:
         time.sleep(rng.uniform(0.0, 1.5))
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        at = torch.load(run_dir / "checkpoint.pt", weights_only=True)["iteration"] if (run_dir / "checkpoint.pt").exists() else None
+        at = (
+            torch.load(run_dir / "checkpoint.pt", weights_only=True)["iteration"]
+            if (run_dir / "checkpoint.pt").exists()
+            else None
+        )
         temps = sorted(p.name for p in run_dir.rglob("*.tmp"))
         resumed = cli([*overrides, "iterations=30", f"hydra.run.dir={run_dir}"])  # resume=auto
         final = torch.load(run_dir / "checkpoint.pt", weights_only=True)["policy_state"]
@@ -309,7 +388,8 @@ def kill_cases(out: Path, reference: dict, count: int, seed: int) -> None:
         record(
             f"SIGKILL after {'no checkpoint' if at is None else f'checkpoint {at}'} "
             f"(exit {proc.returncode}), then the same command",
-            resumed.returncode, msg,
+            resumed.returncode,
+            msg,
             f"final policy {'bit-identical' if same else 'DIFFERS'}; temp files left by the kill: {temps or 'none'}",
             held,
         )
@@ -338,19 +418,34 @@ def disk_cases(out: Path, base: Path) -> None:
             with contextlib.suppress(Exception):
                 ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)["iteration"]
             msg = said(r)
-            held = r.returncode == 3 and "disk full" in msg and not temps and "Traceback" not in r.stderr
+            held = (
+                r.returncode == 3
+                and "disk full" in msg
+                and not temps
+                and "Traceback" not in r.stderr
+            )
             held = held and status == "failed"
             kept_copy = out / f"kept_{size}"
             if run_dir.exists():
                 shutil.copytree(run_dir, kept_copy, dirs_exist_ok=True)
-            record(f"disk full ({size} file system, 200 iterations)", r.returncode, msg,
-                   f"checkpoint of iteration {ckpt}; metrics.json status {status}; temp files: {temps or 'none'}", held)
+            record(
+                f"disk full ({size} file system, 200 iterations)",
+                r.returncode,
+                msg,
+                f"checkpoint of iteration {ckpt}; metrics.json status {status}; temp files: {temps or 'none'}",
+                held,
+            )
             if ckpt is not None:  # the kept checkpoint resumes once there is space
                 lock = kept_copy / ".lock"
                 r = cli([*LQ, "iterations=200", "checkpoint_every=3", f"resume={kept_copy}"])
                 msg = said(r)
-                record(f"resume the run of the full disk ({size}) where there is space", r.returncode, msg,
-                       f"lock file {'reused' if lock.exists() else 'absent'}", r.returncode == 0 and f"resumed from iteration {ckpt}" in msg)
+                record(
+                    f"resume the run of the full disk ({size}) where there is space",
+                    r.returncode,
+                    msg,
+                    f"lock file {'reused' if lock.exists() else 'absent'}",
+                    r.returncode == 0 and f"resumed from iteration {ckpt}" in msg,
+                )
         finally:
             subprocess.run(["umount", str(mnt)], capture_output=True)
 
@@ -359,68 +454,123 @@ def disk_cases(out: Path, base: Path) -> None:
         try:
             r = fresh_run(mnt / "run")
             msg = said(r)
-            record("hydra.run.dir inside a read-only file system", r.returncode, msg,
-                   "nothing written" if not (mnt / "run").exists() else "WRITTEN",
-                   r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr)
+            record(
+                "hydra.run.dir inside a read-only file system",
+                r.returncode,
+                msg,
+                "nothing written" if not (mnt / "run").exists() else "WRITTEN",
+                r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr,
+            )
             r = cli([*LQ, "iterations=4"], cwd=mnt)
             msg = said(r)
-            record("default outputs/ in a read-only working directory", r.returncode, msg,
-                   "nothing written" if not any(mnt.iterdir()) else "WRITTEN",
-                   r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr)
+            record(
+                "default outputs/ in a read-only working directory",
+                r.returncode,
+                msg,
+                "nothing written" if not any(mnt.iterdir()) else "WRITTEN",
+                r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr,
+            )
         finally:
             subprocess.run(["umount", str(mnt)], capture_output=True)
     blocker = out / "a_file"
     blocker.write_text("x")
     r = fresh_run(blocker / "run")
     msg = said(r)
-    record("hydra.run.dir under a regular file", r.returncode, msg, "file unchanged" if blocker.read_text() == "x" else "CHANGED",
-           r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr)
+    record(
+        "hydra.run.dir under a regular file",
+        r.returncode,
+        msg,
+        "file unchanged" if blocker.read_text() == "x" else "CHANGED",
+        r.returncode == 2 and "not writable" in msg and "Traceback" not in r.stderr,
+    )
 
 
 def concurrent_cases(out: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     run_dir = out / "busy"
     first = subprocess.Popen(
-        [sys.executable, "-m", "pireps_torch.cli", *LQ, "iterations=100000", "checkpoint_every=3",
-         f"hydra.run.dir={run_dir}"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "pireps_torch.cli",
+            *LQ,
+            "iterations=100000",
+            "checkpoint_every=3",
+            f"hydra.run.dir={run_dir}",
+        ],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         while not (run_dir / "checkpoint.pt").exists():
             time.sleep(0.01)
         os.kill(first.pid, signal.SIGSTOP)  # hold it still so the directory can be compared
         before = snapshot(run_dir)
-        for extra, name in (([], "the same command"), (["resume=null"], "resume=null"),
-                            ([f"resume={run_dir}"], "resume=<that dir>"),
-                            (["seed=5"], "another seed")):
+        for extra, name in (
+            ([], "the same command"),
+            (["resume=null"], "resume=null"),
+            ([f"resume={run_dir}"], "resume=<that dir>"),
+            (["seed=5"], "another seed"),
+        ):
             r = cli([*LQ, "iterations=100000", f"hydra.run.dir={run_dir}", *extra])
             msg = said(r)
             same = snapshot(run_dir) == before
-            record(f"second pireps-train into a running run's directory ({name})", r.returncode, msg,
-                   "directory untouched" if same else "CHANGED",
-                   r.returncode == 2 and "in use by another run" in msg and same)
+            record(
+                f"second pireps-train into a running run's directory ({name})",
+                r.returncode,
+                msg,
+                "directory untouched" if same else "CHANGED",
+                r.returncode == 2 and "in use by another run" in msg and same,
+            )
         os.kill(first.pid, signal.SIGCONT)
         first.send_signal(signal.SIGKILL)
         first.wait()
         r = cli([*LQ, "iterations=6", "checkpoint_every=3", f"hydra.run.dir={run_dir}"])
         msg = said(r)
-        record("after the holder is killed (its .lock left on disk), the same command", r.returncode, msg,
-               "resumed in place", r.returncode == 0)
+        record(
+            "after the holder is killed (its .lock left on disk), the same command",
+            r.returncode,
+            msg,
+            "resumed in place",
+            r.returncode == 0,
+        )
     finally:
         with contextlib.suppress(ProcessLookupError):
             first.kill()
     # two started at the same moment
     run_dir = out / "race"
-    procs = [subprocess.Popen([sys.executable, "-m", "pireps_torch.cli", *LQ, "iterations=6",
-                               "checkpoint_every=3", f"hydra.run.dir={run_dir}"], env=env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "pireps_torch.cli",
+                *LQ,
+                "iterations=6",
+                "checkpoint_every=3",
+                f"hydra.run.dir={run_dir}",
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(2)
+    ]
     results = [(p.wait(), p.stderr.read()) for p in procs]
     codes = sorted(c for c, _ in results)
     msg = next((first_message(e) for c, e in results if c != 0), "")
     payload = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     temps = sorted(p.name for p in run_dir.rglob("*.tmp"))
     ok = codes in ([0, 0], [0, 2]) and payload["iteration"] == 6 and not temps
-    record("two pireps-train started together into one directory", codes, msg or "both completed (one after the other)",
-           f"checkpoint of iteration {payload['iteration']}, temp files: {temps or 'none'}", ok)
+    record(
+        "two pireps-train started together into one directory",
+        codes,
+        msg or "both completed (one after the other)",
+        f"checkpoint of iteration {payload['iteration']}, temp files: {temps or 'none'}",
+        ok,
+    )
 
 
 def main() -> None:
@@ -449,10 +599,15 @@ def main() -> None:
     held = sum(r["held"] for r in ROWS)
     print(f"{len(ROWS)} inputs: {held} held, {len(ROWS) - held} did not")
     if args.markdown:
-        lines = ["| # | input | exit | what the user saw | what was kept | held |", "|---|---|---|---|---|---|"]
+        lines = [
+            "| # | input | exit | what the user saw | what was kept | held |",
+            "|---|---|---|---|---|---|",
+        ]
         for i, r in enumerate(ROWS, 1):
             m = r["message"].replace("|", "\\|")[:220]
-            lines.append(f"| {i} | {r['input']} | {r['exit']} | {m} | {r['kept']} | {'yes' if r['held'] else 'NO'} |")
+            lines.append(
+                f"| {i} | {r['input']} | {r['exit']} | {m} | {r['kept']} | {'yes' if r['held'] else 'NO'} |"
+            )
         args.markdown.write_text("\n".join(lines) + "\n")
     sys.exit(0 if held == len(ROWS) else 1)
 

@@ -27,19 +27,18 @@ from typing import Any
 
 from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.checkpoint import CHECKPOINT_NAME, checkpoint_file, is_disk_full
+from pireps_torch.compatibility import check_compatible
 from pireps_torch.logger import RunLogger
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks.base import Task
 from pireps_torch.training import persistence
-from pireps_torch.compatibility import check_compatible
 from pireps_torch.training.callbacks import (
     Callback,
     IterationFunction,
     as_callback,
     default_callbacks,
 )
-
 from pireps_torch.training.faults import (
     FAULTS,
     TrainingFailed,

@@ -134,8 +134,14 @@ def restored_state(
     try:
         payload = load_checkpoint(path)
         return _restore(
-            path, payload, output_dir=output_dir, policy=policy, algorithm=algorithm,
-            device=device, config=config, iterations=iterations,
+            path,
+            payload,
+            output_dir=output_dir,
+            policy=policy,
+            algorithm=algorithm,
+            device=device,
+            config=config,
+            iterations=iterations,
         )
     except CheckpointError as err:
         raise ConfigError(f"resume: {err}") from err
@@ -237,7 +243,11 @@ def _checked_history(where: str, history: Any, iteration: int) -> list[dict[str,
         )
     for row in history:
         for key, value in row.items():
-            if not isinstance(key, str) or isinstance(value, bool) or not isinstance(value, (int, float)):
+            if (
+                not isinstance(key, str)
+                or isinstance(value, bool)
+                or not isinstance(value, (int, float))
+            ):
                 raise CheckpointError(
                     f"{where}: history row {row.get('iteration')}: {key!r} must be a number, got {value!r}"
                 )
@@ -252,7 +262,11 @@ def _set_generator_state(where: str, name: str, gen: torch.Generator, state: Any
         and state.dtype == torch.uint8
         and state.shape == expected.shape
     ):
-        got = f"{state.dtype} of shape {tuple(state.shape)}" if isinstance(state, torch.Tensor) else type(state).__name__
+        got = (
+            f"{state.dtype} of shape {tuple(state.shape)}"
+            if isinstance(state, torch.Tensor)
+            else type(state).__name__
+        )
         raise CheckpointError(
             f"{where}: rng[{name!r}] must be a generator state (uint8 of shape "
             f"{tuple(expected.shape)}), got {got}"
@@ -260,7 +274,9 @@ def _set_generator_state(where: str, name: str, gen: torch.Generator, state: Any
     try:
         gen.set_state(state.cpu() if gen.device.type == "cpu" else state)
     except (RuntimeError, ValueError, TypeError) as err:
-        raise CheckpointError(f"{where}: rng[{name!r}] is not a valid generator state: {err}") from err
+        raise CheckpointError(
+            f"{where}: rng[{name!r}] is not a valid generator state: {err}"
+        ) from err
 
 
 def _check_finite_tensors(where: str, plain: Any) -> None:

@@ -22,9 +22,11 @@ import torch
 from pireps_torch.validation import ConfigError
 
 LOCK_NAME = ".lock"
-# Temporaries and allocator slack on top of the tensors an iteration keeps (measured on the
-# swing-up: peak resident memory of one iteration at N = 20000 is about 1.6× the tensors).
-SLACK = 2.0
+# Headroom on the count of `iteration_bytes`. The count alone is already above what one
+# iteration takes (double-link swing-up, one rollout and one PI-REPS update, growth of the peak
+# resident memory: 480 MB at N = 20000 and 773 MB at N = 40000, against 636 and 1272 MB
+# counted), so none is added.
+SLACK = 1.0
 
 
 def iteration_bytes(*, task: Any, policy: Any, num_samples: int) -> int:
@@ -33,7 +35,8 @@ def iteration_bytes(*, task: Any, policy: Any, num_samples: int) -> int:
     Per sample and step: the state (n), the command, the noise and the total control (3m),
     reward and log-ratio (2), the dual's quadratic state features and their standardised copy
     (2·(n(n+3)/2 + 1)), the fit's design row and its weighted copy (2·(n + 1 + m)); all in the
-    task's dtype, times `SLACK`.
+    task's dtype, times `SLACK`. An upper bound: the temporaries of one step are freed before
+    the next.
     """
     n, m, horizon = task.state_dim, task.action_dim, task.horizon
     features = n * (n + 3) // 2 + 1
