@@ -24,8 +24,8 @@ class RunLogger:
 
     Args:
         log_dir: the run's output directory; TensorBoard events go to ``log_dir/tb``.
-        purge_step: when continuing in the same directory, the first step this session
-            writes; TensorBoard hides every event an earlier session wrote at this step or
+        purge_step: when continuing in the same directory, the first step this process
+            writes; TensorBoard hides every event an earlier process wrote at this step or
             later, so a step logged before a crash and again after the resume shows once.
     """
 

@@ -116,7 +116,9 @@ def test_bad_values_are_named(override, message):
 def test_a_device_this_machine_lacks_is_refused():
     with pytest.raises(ConfigError, match="device='cuda' but no CUDA device is available here"):
         build(_compose("device=cuda"))
-    with pytest.raises(ConfigError, match=r"policy\.device='cuda:1' but no CUDA device is available"):
+    with pytest.raises(
+        ConfigError, match=r"policy\.device='cuda:1' but no CUDA device is available"
+    ):
         build(_compose("policy.device=cuda:1"))
 
 

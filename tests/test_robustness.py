@@ -1,4 +1,4 @@
-"""Bad input, numerical faults, kills and resumes, unsafe checkpoints, sweeps (issue 6).
+"""Bad input, numerical faults, kills and resumes, unsafe checkpoints, sweeps.
 
 Runs are tiny (the linear-quadratic task, 12 steps, 48 samples), so each in-process run
 takes well under a second; the few command-line tests start subprocesses only where the
@@ -304,7 +304,7 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_result(tmp_path):
     history = json.loads((tmp_path / "run" / "metrics.json").read_text())["history"]
     assert [row["iteration"] for row in history] == list(range(8))
     assert _without_timings(history) == _without_timings(ref["history"])
-    assert _steps(tmp_path / "run") == list(range(1, 8))  # steps 4, 5 of the first session purged
+    assert _steps(tmp_path / "run") == list(range(1, 8))  # steps 4, 5 of the first process purged
 
 
 def test_resume_into_a_new_directory_leaves_the_original(tmp_path):

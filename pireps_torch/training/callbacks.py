@@ -3,7 +3,7 @@
 A callback overrides any of four hooks; the `Trainer` calls them in this order:
 
 - ``on_training_start(trainer)``: the run's start is known (``trainer.state``, fresh or
-  restored) and its logger is open; nothing of this session is logged yet.
+  restored) and its logger is open; nothing of this process is logged yet.
 - ``on_update_end(trainer, iteration, metrics)``: after the iteration's update (for a fresh
   run also at iteration 0, before any rollout: the untrained policy), before its row is
   logged; a callback may add figures to ``metrics``.
@@ -78,7 +78,7 @@ def as_callback(callback: Callback | IterationFunction) -> Callback:
 
 class EvaluationCallback(Callback):
     """Every ``every`` iterations, at 0 and at the last: the mean policy on fresh noisy
-    rollouts (ALGORITHM.md §5), added to the row as ``eval/…`` with ``time/eval``.
+    rollouts (docs/algorithm.md §5), added to the row as ``eval/…`` with ``time/eval``.
 
     Draws from the run's evaluation stream (``trainer.state.eval_gen``), which the checkpoint
     holds, so a resumed run evaluates on the same rollouts as the uninterrupted one.

@@ -63,7 +63,7 @@ class Trainer:
     Each iteration: N rollouts of the current policy (N = ``algorithm.rollouts_at(iteration)``;
     ``train/samples`` counts the rollouts so far), the algorithm's update, then the callbacks:
     every ``eval_every`` iterations an evaluation of the mean policy on fresh noisy rollouts
-    (ALGORITHM.md §5), every ``checkpoint_every`` a checkpoint. Writes to ``output_dir``:
+    (docs/algorithm.md §5), every ``checkpoint_every`` a checkpoint. Writes to ``output_dir``:
     TensorBoard events (``tb/``), ``metrics.json`` and ``checkpoint.pt``.
 
     Faults: a rollout with NaN/Inf states, rewards or log-ratios, an update that leaves a
@@ -89,7 +89,7 @@ class Trainer:
             resume it must equal the checkpoint's except for `persistence.RESUMABLE_KEYS`.
         resume_from: a run directory (or its checkpoint file) to continue. The same
             directory as ``output_dir`` continues the run in place (TensorBoard hides what an
-            earlier session logged after the checkpoint); another one starts a new directory
+            earlier process logged after the checkpoint); another one starts a new directory
             that inherits the history. None starts afresh, and refuses an ``output_dir`` that
             already holds a checkpoint rather than overwrite it.
     """

@@ -67,7 +67,7 @@ class RunState:
             nothing in training).
         history: one row of metrics per logged iteration, ``{"iteration": i, …}``.
         resumed_from: the iteration each earlier resume started from.
-        elapsed_s: wall time of the earlier sessions of this run.
+        elapsed_s: wall time of the earlier processes of this run.
         checkpoint_iteration: the iteration of the checkpoint in the output directory that
             this run wrote (None: none yet); not stored, it is where the file is.
     """
