@@ -112,14 +112,17 @@ def test_rebuild_refuses_a_class_it_was_not_given():
 
 def test_defaults_are_the_papers_double_link_and_pireps():
     task_yaml = OmegaConf.to_container(OmegaConf.load(CONF / "task" / "double_link.yaml"))
-    algorithm_yaml = OmegaConf.to_container(OmegaConf.load(CONF / "algorithm" / "pireps.yaml"))
+    # pireps.yaml (the default) extends pireps_paper.yaml, which holds every key
+    algorithm_yaml = OmegaConf.to_container(
+        OmegaConf.load(CONF / "algorithm" / "pireps_paper.yaml")
+    )
     task_args = SwingUpTask().constructor_arguments()
     for key, value in task_yaml.items():
         if key not in ("_target_", "dtype", "device"):
             assert task_args[key] == value, key
     algorithm_args = PIREPS().constructor_arguments()
     for key, value in algorithm_yaml.items():
-        if key != "_target_":
+        if key not in ("_target_", "defaults"):
             assert algorithm_args[key] == value, key
 
 
