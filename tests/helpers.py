@@ -4,6 +4,19 @@ from __future__ import annotations
 
 from hydra import compose, initialize_config_module
 
+# Model-based PI-REPS on a short linear-quadratic task: few real rollouts, 200 virtual ones.
+MODEL_BASED_LQ = (
+    "task=linear_quadratic",
+    "task.horizon=12",
+    "eval_samples=16",
+    "eval_every=2",
+    "progress=false",
+    "algorithm=pireps_model_based",
+    "algorithm.initial_rollouts=10",
+    "algorithm.rollouts_per_iteration=4",
+    "algorithm.pireps.num_samples=200",
+)
+
 
 def compose_config(*overrides: str, hydra: bool = False):
     """The composed ``config`` with ``overrides``; ``hydra`` also returns the hydra node."""

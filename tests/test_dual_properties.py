@@ -30,13 +30,8 @@ FEATURE_KINDS = (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_math_thread():
-    """Tiny problems run fastest on one thread, and a loaded machine cannot stall them."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Tiny problems run fastest on one thread (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("one_math_thread")
 
 
 def examples(n: int) -> settings:

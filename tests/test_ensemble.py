@@ -6,8 +6,8 @@ import json
 
 import pytest
 import torch
+from helpers import MODEL_BASED_LQ, interrupt_then_resume
 from helpers import compose_config as _compose
-from helpers import interrupt_then_resume
 from hydra.errors import ConfigCompositionException
 
 from pireps_torch.algorithms import PIREPS
@@ -138,15 +138,7 @@ def test_the_state_round_trips_and_a_mismatched_warm_start_is_refused(double_lin
 # ---- the algorithm with model=ensemble ---------------------------------------------------------
 
 LQ = (
-    "task=linear_quadratic",
-    "task.horizon=12",
-    "eval_samples=16",
-    "eval_every=2",
-    "progress=false",
-    "algorithm=pireps_model_based",
-    "algorithm.initial_rollouts=10",
-    "algorithm.rollouts_per_iteration=4",
-    "algorithm.pireps.num_samples=200",
+    *MODEL_BASED_LQ,
     "algorithm/model=ensemble",
     "algorithm.model.members=3",
     "algorithm.model.hidden=16",

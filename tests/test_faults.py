@@ -34,12 +34,8 @@ LQ = (
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_math_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Tiny problems run fastest on one thread (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("one_math_thread")
 
 
 def _callback(capsys, *overrides: str) -> tuple[int, str]:

@@ -6,8 +6,8 @@ import json
 
 import pytest
 import torch
+from helpers import MODEL_BASED_LQ, interrupt_then_resume
 from helpers import compose_config as _compose
-from helpers import interrupt_then_resume
 
 from pireps_torch.algorithms import PIREPS, PIREPSState
 from pireps_torch.algorithms.model_based import VIRTUAL_SEED_STRIDE, PIREPSModelBased, VirtualTask
@@ -169,17 +169,7 @@ def test_saturated_controls_are_clipped_before_the_model():
 
 # ---- the algorithm and the trainer mode ------------------------------------------------------
 
-LQ = (
-    "task=linear_quadratic",
-    "task.horizon=12",
-    "eval_samples=16",
-    "eval_every=2",
-    "progress=false",
-    "algorithm=pireps_model_based",
-    "algorithm.initial_rollouts=10",
-    "algorithm.rollouts_per_iteration=4",
-    "algorithm.pireps.num_samples=200",
-)
+LQ = MODEL_BASED_LQ
 
 
 def test_the_config_builds_the_paper_protocol():

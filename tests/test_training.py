@@ -26,12 +26,8 @@ from pireps_torch.training import Callback, Trainer
 SELF_DESCRIBING = hasattr(LinearGaussianPolicy, "constructor_arguments")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_math_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Tiny problems run fastest on one thread (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("one_math_thread")
 
 
 def _parts():
