@@ -321,3 +321,31 @@ def test_an_unwritable_output_directory_is_refused_before_any_work(tmp_path, cap
     assert code == 2
     assert f"output directory {blocker / 'run'} is not writable" in err
     assert blocker.read_text() == "x"
+
+
+def test_a_data_parallel_run_counts_each_process_share_on_this_machine(monkeypatch):
+    class Task:
+        state_dim, action_dim, horizon = 4, 2, 70
+        noise_cov = torch.eye(2, dtype=torch.float64)
+
+    class Algorithm:
+        def rollouts_at(self, iteration):
+            return 10**6
+
+    share = resources.iteration_bytes(task=Task, policy=None, num_samples=250_000)
+    monkeypatch.setattr(resources, "available_bytes", lambda device: (3 * share, "test"))
+    cpu = torch.device("cpu")
+    kwargs = {
+        "task": Task,
+        "policy": None,
+        "algorithm": Algorithm(),
+        "eval_samples": 10,
+        "device": cpu,
+    }
+    # 4 processes on 2 machines: 2 shares here fit in 3 shares' worth of memory
+    resources.check_memory(**kwargs, processes=4, processes_here=2)
+    # all 4 on this machine (the default when the launcher does not say): 4 shares do not
+    with pytest.raises(ConfigError, match=r"\(4 of 4 processes on this machine\)"):
+        resources.check_memory(**kwargs, processes=4)
+    with pytest.raises(ConfigError, match=r"algorithm.num_samples=1000000: one iteration"):
+        resources.check_memory(**kwargs)

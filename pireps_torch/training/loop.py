@@ -44,6 +44,7 @@ from pireps_torch.distributed import (
     shard_sizes,
     sharded_rollout,
 )
+from pireps_torch.launch import launch_environment
 from pireps_torch.logger import RunLogger
 from pireps_torch.policies.base import Policy, check_fit_accepts_group
 from pireps_torch.tasks.base import Task
@@ -186,6 +187,8 @@ class Trainer:
             algorithm=self.algorithm,
             eval_samples=self.eval_samples,
             device=device,
+            processes=self.group.size,
+            processes_here=_processes_here(self.group.size),
         )
         if self.resume_from is None:
             state = persistence.fresh_state(
@@ -570,3 +573,15 @@ def _check_group(
             )
         check_fit_accepts_group(policy)
     return group, shards
+
+
+def _processes_here(processes: int) -> int | None:
+    """How many of the run's ``processes`` share this machine, from the launcher's
+    environment when it describes this run (None, i.e. all of them, when it does not)."""
+    if processes == 1:
+        return 1
+    try:
+        place = launch_environment()
+    except ConfigError:
+        return None
+    return place.local_world_size if place.world_size == processes else None

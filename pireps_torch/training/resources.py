@@ -90,9 +90,21 @@ def _gigabytes(n: int) -> str:
 
 
 def check_memory(
-    *, task: Any, policy: Any, algorithm: Any, eval_samples: int, device: torch.device
+    *,
+    task: Any,
+    policy: Any,
+    algorithm: Any,
+    eval_samples: int,
+    device: torch.device,
+    processes: int = 1,
+    processes_here: int | None = None,
 ) -> None:
     """Refuse a run whose largest batch cannot fit in free memory.
+
+    In a data-parallel run each of the ``processes`` holds its share of every batch
+    (⌈N/P⌉ samples), and the ``processes_here`` that share this machine's memory (default:
+    all of them) together hold that many shares; on CUDA each process has a device of its
+    own, so one share is compared with its free memory.
 
     Raises:
         ConfigError: naming the key whose batch needs the most, the estimate and what is free.
@@ -102,11 +114,14 @@ def check_memory(
     if nested is not None and hasattr(nested, "num_samples"):
         batches["algorithm.pireps.num_samples"] = int(nested.num_samples)
     key = max(batches, key=batches.get)
-    need = iteration_bytes(task=task, policy=policy, num_samples=batches[key])
+    share = -(-batches[key] // processes)
+    here = 1 if device.type == "cuda" else (processes if processes_here is None else processes_here)
+    need = here * iteration_bytes(task=task, policy=policy, num_samples=share)
     free, source = available_bytes(device)
     if free is not None and need > free:
+        per = "" if processes == 1 else f" ({here} of {processes} processes on this machine)"
         raise ConfigError(
-            f"{key}={batches[key]}: one iteration needs about {_gigabytes(need)} of memory, "
+            f"{key}={batches[key]}: one iteration needs about {_gigabytes(need)} of memory{per}, "
             f"{_gigabytes(free)} is available ({source}); lower {key}"
         )
 
