@@ -106,16 +106,44 @@ def balance(frame_skips, sigmas, weight: float, samples: int, seed: int) -> None
 
 
 def ilqr(
-    frame_skip: int, horizon: int, weight: float, window: int, sigma: float, iters: int, seed: int
+    frame_skip: int,
+    horizon: int,
+    weight: float,
+    window: int,
+    sigma: float,
+    iters: int,
+    seed: int,
+    velocity_weight: float = 0.0,
+    joint_weight: float = 0.0,
+    samples: int = 0,
+    period: float = 2.5,
+    amplitude: float = 0.3,
+    success_time: float = 2.0,
+    velocity_steps: int | None = None,
+    final_steps: int = 0,
+    final_scale: float = 1.0,
 ):
+    """iLQR from hanging on the cost over the last ``window`` states; then, with ``samples``,
+    the resulting time-varying feedback law under the control noise σ_w."""
     sys = Acrobot(frame_skip)
     T, R = horizon, sys.dt / sigma**2
-    w = np.array([weight if t >= T + 1 - window else 0.0 for t in range(T + 1)])
+    left = T + 1 - np.arange(T + 1)  # states from t to the end
+    on = (left <= window) * np.where(left <= final_steps, final_scale, 1.0)
+    moving = left <= (window if velocity_steps is None else velocity_steps)
+    wp, wv, wq = weight * on, velocity_weight * on * moving, joint_weight * on
+
+    def state_cost(t, x):
+        r, jac = tip_residual(x)
+        c = wp[t] * r @ r + wv[t] * x[2:] @ x[2:] + wq[t] * x[:2] @ x[:2]
+        lx, lxx = np.zeros(4), np.zeros((4, 4))
+        lx[:2] = 2 * wp[t] * jac.T @ r + 2 * wq[t] * x[:2]
+        lx[2:] = 2 * wv[t] * x[2:]
+        lxx[:2, :2] = 2 * wp[t] * jac.T @ jac + 2 * wq[t] * np.eye(2)
+        lxx[2:, 2:] = 2 * wv[t] * np.eye(2)
+        return c, lx, lxx
 
     def cost(xs, us):
-        return sum(w[t] * np.sum(tip_residual(xs[t])[0] ** 2) for t in range(T + 1)) + (
-            0.5 * R * np.sum(us**2)
-        )
+        return sum(state_cost(t, xs[t])[0] for t in range(T + 1)) + 0.5 * R * np.sum(us**2)
 
     def roll(v, xs=None, k=None, K=None, alpha=1.0):
         out, vn = [np.array([np.pi, 0.0, 0.0, 0.0])], v.copy()
@@ -126,23 +154,20 @@ def ilqr(
         return np.array(out), vn
 
     rng = np.random.default_rng(seed)
-    v = 0.3 * np.sin(np.arange(T) * sys.dt * 2 * np.pi / 2.5)[:, None]
+    v = amplitude * np.sin(np.arange(T) * sys.dt * 2 * np.pi / period)[:, None]
     v = v + 0.01 * rng.standard_normal((T, 1))
     xs, v = roll(v)
     j, mu, start = cost(xs, np.tanh(v)), 1e-3, time.time()
+    Ks = np.zeros((T, 1, 4))
     for _ in range(iters):
         us = np.tanh(v)
-        r, jac = tip_residual(xs[T])
-        vx, vxx = np.zeros(4), np.zeros((4, 4))
-        vx[:2], vxx[:2, :2] = 2 * w[T] * jac.T @ r, 2 * w[T] * jac.T @ jac
+        _, vx, vxx = state_cost(T, xs[T])
         ks, Ks = np.zeros((T, 1)), np.zeros((T, 1, 4))
         for t in reversed(range(T)):
             a, b = sys.linearise(xs[t], float(us[t, 0]))
             g = 1 - us[t, 0] ** 2
             bv = b * g
-            r, jac = tip_residual(xs[t])
-            lx, lxx = np.zeros(4), np.zeros((4, 4))
-            lx[:2], lxx[:2, :2] = 2 * w[t] * jac.T @ r, 2 * w[t] * jac.T @ jac
+            _, lx, lxx = state_cost(t, xs[t])
             qx, qu = lx + a.T @ vx, R * us[t] * g + bv.T @ vx
             qxx = lxx + a.T @ vxx @ a
             quu = R * g * g + float((bv.T @ vxx @ bv)[0, 0]) + mu
@@ -166,12 +191,32 @@ def ilqr(
             if mu > 1e6:
                 break
     dist = np.hypot(*tip_residual(xs.T)[0])
-    final = np.sqrt(np.mean(dist[-20:] ** 2))
-    print(
-        f"iLQR T = {T} × {sys.dt:g} s, reward on the last {window} states, w_p = {weight:g}: "
-        f"cost {j:.0f}, tip RMS over the last 2 s {final:.2f} m, closest {dist.min():.2f} m "
-        f"at t = {dist.argmin() * sys.dt:.1f} s ({time.time() - start:.0f} s)"
+    last = round(success_time / sys.dt)
+    final = np.sqrt(np.mean(dist[-last:] ** 2))
+    line = (
+        f"iLQR T = {T} × {sys.dt:g} s, window {window} (velocity {velocity_steps}, × "
+        f"{final_scale:g} on {final_steps}), w_p = {weight:g}, w_v = {velocity_weight:g}, w_q = {joint_weight:g}, σ_w = {sigma:g}: cost {j:.0f}, tip RMS "
+        f"over the last {success_time:g} s {final:.3f} m, closest {dist.min():.2f} m at t = "
+        f"{dist.argmin() * sys.dt:.1f} s ({time.time() - start:.0f} s)"
     )
+    if samples:
+        # the law u = tanh(v_t + K_t (x − x̄_t)) from the task's x_0 under the control noise
+        x = np.array([np.pi, 0.0, 0.0, 0.0]) + rng.uniform(-1, 1, (samples, 4)) * [
+            0.05,
+            0.05,
+            0.1,
+            0.1,
+        ]
+        d = [np.hypot(*tip_residual(x.T)[0])]
+        for t in range(T):
+            u = np.tanh(v[t, 0] + (x - xs[t]) @ Ks[t, 0])
+            u = u + sigma / np.sqrt(sys.dt) * rng.standard_normal(samples)
+            x = np.array([sys.step(x[i], float(u[i])) for i in range(samples)])
+            d.append(np.hypot(*tip_residual(x.T)[0]))
+        rms = np.sqrt(np.mean(np.square(d[-last:]), 0))
+        line += f"; under the noise ({samples}): RMS {rms.mean():.3f} m, success {np.mean(rms < 0.2):.2f}"
+    print(line, flush=True)
+    return xs, v, Ks
 
 
 def closeness(run: str, samples: int, seed: int) -> None:
@@ -224,6 +269,13 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--window", type=int, default=101)
     parser.add_argument("--iterations", type=int, default=150)
+    parser.add_argument("--velocity-weight", type=float, default=0.0)
+    parser.add_argument("--joint-weight", type=float, default=0.0)
+    parser.add_argument("--velocity-steps", type=int, default=None)
+    parser.add_argument("--final-steps", type=int, default=0)
+    parser.add_argument("--final-scale", type=float, default=1.0)
+    parser.add_argument("--period", type=float, default=2.5, help="ilqr's initial sine (s)")
+    parser.add_argument("--amplitude", type=float, default=0.3)
     args = parser.parse_args()
     if args.what == "closeness":
         closeness(args.run, args.samples, args.seed)
@@ -238,6 +290,14 @@ def main() -> None:
             args.sigma,
             args.iterations,
             args.seed,
+            velocity_weight=args.velocity_weight,
+            joint_weight=args.joint_weight,
+            samples=args.samples,
+            period=args.period,
+            amplitude=args.amplitude,
+            velocity_steps=args.velocity_steps,
+            final_steps=args.final_steps,
+            final_scale=args.final_scale,
         )
 
 

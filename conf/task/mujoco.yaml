@@ -12,7 +12,12 @@ end_effector: null          # a site or body (its centre of mass)
 target: null                # [x, y, z], or a site/body whose position is the target
 target_offset: [0.0, 0.0, 0.0]
 target_weight: 0.0          # w_p on |p − p*|²
+energy_target: null         # E* (J), or {joint: qpos}: the energy of that pose at rest
+energy_weight: 0.0          # w_E on (E − E*)², E = kinetic + potential (MuJoCo's)
 reward_steps: 1             # the costs apply to the last this many states
+velocity_steps: null        # the velocity cost on the last this many only (null: all reward_steps)
+final_steps: 0              # the costs of the last this many states ...
+final_scale: 1.0            # ... are multiplied by this
 noise_std: 1.0              # σ_w per actuator (ctrl units per √s): Σ_ε = σ_w²/dt · I
 temperature: 1.0            # λ (R = λ Σ_ε⁻¹)
 initial_qpos: null          # {joint: qpos} replacing the model's qpos0

@@ -302,15 +302,20 @@ class MujocoKinematics:
     each state by one threaded ``mujoco.rollout`` call of one step whose sensor values are
     those of the state it starts from. Bodies give their centre of mass (``xipos``).
 
+    With ``energy``, also the mechanical energy of each state, kinetic plus potential as
+    MuJoCo computes it (its ``potential`` and ``kinetic`` sensors: gravity and springs), from
+    the same call (`evaluate`).
+
     Args:
         dynamics: the `MujocoDynamics` whose states are given.
-        points: names of sites or bodies (a site is looked up first).
+        points: names of sites or bodies (a site is looked up first); may be empty.
+        energy: also evaluate the mechanical energy.
 
     Raises:
         ConfigError: a name that is neither a site nor a body of the model.
     """
 
-    def __init__(self, dynamics: MujocoDynamics, points: list[str]) -> None:
+    def __init__(self, dynamics: MujocoDynamics, points: list[str], energy: bool = False) -> None:
         mujoco = dynamics._mujoco
         self.dynamics, self.points = dynamics, list(points)
         path = str(resolve_model_path(dynamics.model_file))
@@ -334,18 +339,35 @@ class MujocoKinematics:
                 objtype=objtype,
                 objname=name,
             )
+        self.energy = bool(energy)
+        if self.energy:
+            for kind in ("POTENTIAL", "KINETIC"):
+                spec.add_sensor(
+                    name=f"_pireps_energy_{kind.lower()}",
+                    type=getattr(mujoco.mjtSensor, f"mjSENS_E_{kind}"),
+                )
         self.model = spec.compile()
         # Positions need no contacts or constraint forces: skip their work in the step.
         disable = mujoco.mjtDisableBit
         self.model.opt.disableflags |= disable.mjDSBL_CONSTRAINT | disable.mjDSBL_CONTACT
         self.model.opt.integrator = mujoco.mjtIntegrator.mjINT_EULER
+        # With the model's energy flag on, MuJoCo's kinetic-energy sensor reads data.energy
+        # before the step recomputes it (the previous state's value); off, the sensors
+        # compute the energy of the state itself.
+        self.model.opt.enableflags &= ~int(mujoco.mjtEnableBit.mjENBL_ENERGY)
         first = model.nsensordata
         self._columns = slice(first, first + 3 * len(self.points))
+        self._energy_columns = slice(self._columns.stop, self._columns.stop + 2)
         self._data = [mujoco.MjData(self.model) for _ in range(dynamics.nthread)]
         self._models: list[Any] = []
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
         """Positions of the points at each state, (..., n) → (..., k, 3), in the states' dtype."""
+        return self.evaluate(states)[0]
+
+    def evaluate(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Positions (..., k, 3) and, with ``energy``, the mechanical energy (...) (else None)
+        of states (..., n), in the states' dtype."""
         n = self.dynamics.state_dim
         flat = states.detach().to("cpu", torch.float64).reshape(-1, n).numpy()
         batch = flat.shape[0]
@@ -365,6 +387,9 @@ class MujocoKinematics:
             sensordata=sensors,
         )
         points = torch.from_numpy(np.ascontiguousarray(sensors[:, 0, self._columns]))
-        return points.reshape(*states.shape[:-1], len(self.points), 3).to(
-            states.device, states.dtype
-        )
+        points = points.reshape(*states.shape[:-1], len(self.points), 3)
+        points = points.to(states.device, states.dtype)
+        if not self.energy:
+            return points, None
+        energy = torch.from_numpy(sensors[:, 0, self._energy_columns].sum(-1))
+        return points, energy.reshape(states.shape[:-1]).to(states.device, states.dtype)

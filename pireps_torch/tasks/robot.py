@@ -38,9 +38,13 @@ class RobotTask:
     """Reach joint and/or end-effector targets with a MuJoCo robot, scored on a final window.
 
     Reward on the last ``reward_steps`` states, zero before (docs/algorithm.md §1, r_t(x_t)):
-    r = −(w_q Σ_j (q_j − q*_j)² + w_v q̇ᵀq̇ + w_p |p(x) − p*(x)|²), with the joints j of
-    ``joint_targets``, p the end effector's position and p* the target's (a fixed point, or a
-    site/body of the model, which may move with the state, plus ``target_offset``).
+    r = −s_t (w_q Σ_j (q_j − q*_j)² + v_t w_v q̇ᵀq̇ + w_p |p(x) − p*(x)|² + w_E (E(x) − E*)²),
+    with the joints j of ``joint_targets``, p the end effector's position and p* the target's
+    (a fixed point, or a site/body of the model, which may move with the state, plus
+    ``target_offset``), E the mechanical energy (kinetic + potential, MuJoCo's) and E* its
+    target (``energy_target``: a number, or the energy of a pose at rest);
+    v_t = 1 on the last ``velocity_steps`` states (the whole window by default) and 0 before,
+    s_t = ``final_scale`` on the last ``final_steps`` states and 1 before.
 
     x_0: the model's qpos0 with ``initial_qpos`` replacing named joints' values, plus
     independent uniform spreads ± ``initial_spread`` on joint positions and
@@ -62,7 +66,15 @@ class RobotTask:
         end_effector: a site or body (its centre of mass) of the model.
         target: the end effector's target, a point [x, y, z] or a site/body name.
         target_offset: added to the target's position, [dx, dy, dz].
+        energy_target: E* in J, or {joint name: qpos}: the energy of qpos0 with these
+            joints replaced, at rest (e.g. upright); None: no energy cost.
+        energy_weight: w_E.
         reward_steps: how many final states are rewarded (1 … T+1).
+        velocity_steps: the velocity cost applies to the last this many states only
+            (1 … ``reward_steps``; None: the whole reward window), e.g. arrive at rest.
+        final_steps, final_scale: the costs of the last ``final_steps`` states
+            (0 … ``reward_steps``) are multiplied by ``final_scale`` (> 0), e.g. a dense cost
+            that guides the movement and a heavier one on the states that must hold the goal.
         noise_std: σ_w per actuator (one value for all, or one each); Σ_ε = diag(σ_w²)/dt.
         temperature: λ.
         initial_qpos: {joint name: qpos} replacing qpos0 for hinge/slide joints.
@@ -93,7 +105,12 @@ class RobotTask:
         target: Sequence[float] | str | None = None,
         target_offset: Sequence[float] = (0.0, 0.0, 0.0),
         target_weight: float = 0.0,
+        energy_target: float | Mapping[str, float] | None = None,
+        energy_weight: float = 0.0,
         reward_steps: int = 1,
+        velocity_steps: int | None = None,
+        final_steps: int = 0,
+        final_scale: float = 1.0,
         noise_std: float | Sequence[float] = 1.0,
         temperature: float = 1.0,
         initial_qpos: Mapping[str, float] | None = None,
@@ -110,10 +127,23 @@ class RobotTask:
             raise ConfigError(
                 f"reward_steps must be <= horizon + 1 = {horizon + 1}, got {reward_steps}"
             )
+        if velocity_steps is not None:
+            check_int_at_least("velocity_steps", velocity_steps, 1)
+            if velocity_steps > reward_steps:
+                raise ConfigError(
+                    f"velocity_steps must be <= reward_steps = {reward_steps}, got {velocity_steps}"
+                )
+        check_int_at_least("final_steps", final_steps, 0)
+        if final_steps > reward_steps:
+            raise ConfigError(
+                f"final_steps must be <= reward_steps = {reward_steps}, got {final_steps}"
+            )
+        check_positive("final_scale", final_scale)
         for name, value in (
             ("joint_weight", joint_weight),
             ("velocity_weight", velocity_weight),
             ("target_weight", target_weight),
+            ("energy_weight", energy_weight),
             ("initial_velocity_spread", initial_velocity_spread),
         ):
             check_non_negative(name, value)
@@ -136,6 +166,8 @@ class RobotTask:
             reward_steps,
         )
         self.joint_weight, self.velocity_weight = float(joint_weight), float(velocity_weight)
+        self.velocity_steps = reward_steps if velocity_steps is None else velocity_steps
+        self.final_steps, self.final_scale = final_steps, float(final_scale)
         self.target_weight, self.success_threshold = float(target_weight), float(success_threshold)
         self.clip_command, self.torque_limit = False, None  # the dynamics clips ũ to ctrlrange
 
@@ -162,12 +194,26 @@ class RobotTask:
             else:
                 self._target_point = self._vector("target", target, 3)
         self._offset = self._vector("target_offset", target_offset, 3)
-        self._kinematics = MujocoKinematics(dyn, points) if points else None
+        energy = energy_target is not None
+        self._kinematics = (
+            MujocoKinematics(dyn, points, energy=energy) if points or energy else None
+        )
+        self._has_points = bool(points)
         if not targets and self._kinematics is None:
             raise ConfigError(
-                f"the task on {self.model_file} has no target: give joint_targets and/or "
-                "end_effector with target"
+                f"the task on {self.model_file} has no target: give joint_targets, "
+                "end_effector with target, and/or energy_target"
             )
+        self.energy_weight = float(energy_weight)
+        self.energy_target: float | None = None
+        if isinstance(energy_target, Mapping):
+            pose = torch.as_tensor(dyn.model.qpos0.copy(), **kw)
+            for j, value in dict(energy_target).items():
+                pose[self._scalar_joint("energy_target", j)] = _finite(f"energy_target.{j}", value)
+            rest = torch.cat((pose, torch.zeros(dyn.nv + dyn.na, **kw)))
+            self.energy_target = float(self._kinematics.evaluate(rest)[1])
+        elif energy:
+            self.energy_target = _finite("energy_target", energy_target)
 
         # control noise Σ_ε = diag(σ_w²)/dt (docs/algorithm.md §1)
         std = self._vector("noise_std", noise_std, dyn.action_dim, broadcast=True)
@@ -205,7 +251,14 @@ class RobotTask:
             "target": target if target is None or isinstance(target, str) else list(target),
             "target_offset": list(target_offset),
             "target_weight": target_weight,
+            "energy_target": dict(energy_target)
+            if isinstance(energy_target, Mapping)
+            else energy_target,
+            "energy_weight": energy_weight,
             "reward_steps": reward_steps,
+            "velocity_steps": velocity_steps,
+            "final_steps": final_steps,
+            "final_scale": final_scale,
             "noise_std": std.tolist(),
             "temperature": temperature,
             "initial_qpos": dict(initial_qpos or {}) or None,
@@ -280,47 +333,64 @@ class RobotTask:
         return self._x0 + u * self._spread
 
     def errors(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Squared target errors of states (..., n): ``joint`` Σ_j (q_j − q*_j)² and
-        ``position`` |p − p*|², each (...)."""
+        """Squared target errors of states (..., n): ``joint`` Σ_j (q_j − q*_j)²,
+        ``position`` |p − p*|² and ``energy`` (E − E*)², each (...)."""
         out = {}
         if self._joint_index.numel():
             out["joint"] = (states[..., self._joint_index] - self._joint_target).square().sum(-1)
         if self._kinematics is not None:
-            points = self._kinematics(states)  # (..., 1 or 2, 3)
-            goal = points[..., 1, :] if self._target_point is None else self._target_point
-            out["position"] = (points[..., 0, :] - goal - self._offset).square().sum(-1)
+            points, energy = self._kinematics.evaluate(states)  # (..., 0, 1 or 2, 3), (...)
+            if self._has_points:
+                goal = points[..., 1, :] if self._target_point is None else self._target_point
+                out["position"] = (points[..., 0, :] - goal - self._offset).square().sum(-1)
+            if energy is not None:
+                out["energy"] = (energy - self.energy_target).square()
         return out
 
     def reward(self, states: torch.Tensor) -> torch.Tensor:
-        """The quadratic costs on the last ``reward_steps`` states, (T+1, N, n) → (T+1, N)."""
+        """The quadratic costs on the last ``reward_steps`` states (velocity cost on the last
+        ``velocity_steps``, × ``final_scale`` on the last ``final_steps``), (T+1, N, n) →
+        (T+1, N)."""
         window = states[-self.reward_steps :]
         errors = self.errors(window)
         nq, nv = self.dynamics.nq, self.dynamics.nv
-        cost = self.velocity_weight * window[..., nq : nq + nv].square().sum(-1)
+        cost = window.new_zeros(window.shape[:-1])
+        if self.velocity_weight:
+            speed = window[-self.velocity_steps :, ..., nq : nq + nv].square().sum(-1)
+            cost[-self.velocity_steps :] = self.velocity_weight * speed
         if "joint" in errors:
             cost = cost + self.joint_weight * errors["joint"]
         if "position" in errors:
             cost = cost + self.target_weight * errors["position"]
+        if "energy" in errors:
+            cost = cost + self.energy_weight * errors["energy"]
+        if self.final_steps and self.final_scale != 1.0:
+            cost[-self.final_steps :] = cost[-self.final_steps :] * self.final_scale
         reward = states.new_zeros(states.shape[:-1])
         reward[-self.reward_steps :] = -cost
         return reward
 
     def metrics(self, trajectories: Trajectories) -> dict[str, float]:
-        """``target_error`` (mean RMS over the last ``success_steps`` states), ``success_rate``,
-        and ``joint_error`` beside a position target."""
+        """``target_error`` (mean RMS over the last ``success_steps`` states: of the position,
+        else the joints, else the energy), ``success_rate``, and beside it ``joint_error`` /
+        ``energy_error`` (J) of the other targets."""
         squared = self.errors(trajectories.states[-self.success_steps :])  # each (W, N)
         rms = {}
         if "joint" in squared:  # over the window and the joints, as the swing-up's balance
             rms["joint"] = (squared["joint"].mean(0) / self._joint_index.numel()).sqrt()
         if "position" in squared:
             rms["position"] = squared["position"].mean(0).sqrt()
-        main = rms.get("position", rms.get("joint"))  # (N,)
+        if "energy" in squared:
+            rms["energy"] = squared["energy"].mean(0).sqrt()
+        main = rms.get("position", rms.get("joint", rms.get("energy")))  # (N,)
         figures = {
             "target_error": float(main.mean()),
             "success_rate": float((main < self.success_threshold).to(main.dtype).mean()),
         }
-        if len(rms) == 2:
+        if "position" in rms and "joint" in rms:
             figures["joint_error"] = float(rms["joint"].mean())
+        if "energy" in rms and main is not rms["energy"]:
+            figures["energy_error"] = float(rms["energy"].mean())
         return figures
 
     def __repr__(self) -> str:
