@@ -58,3 +58,23 @@ def test_the_start_hangs_down_and_the_noise_is_sigma_w_over_root_dt(task):
     assert (x0[:, 2:].abs() <= 0.1).all()
     assert task.dynamics.dt == pytest.approx(0.1)
     torch.testing.assert_close(task.noise_cov, torch.tensor([[0.05**2 / 0.1]], dtype=torch.float64))
+
+
+def test_the_energy_gap_from_hanging_to_upright_is_m_g_times_the_rise_of_the_centres():
+    # two 1 kg links of 1 m on a shoulder 2 m up: centres at 2.5 and 3.5 m upright, 1.5 and
+    # 0.5 m hanging, so E*(upright) = 6 g and the gap the swing-up must pump is 4 g (39.24 J)
+    g = 9.81
+    upright = build(
+        compose_config(
+            "task=acrobot",
+            "task.nthread=1",
+            "task.energy_target={shoulder: 0.0, elbow: 0.0}",
+            "task.energy_weight=1.0",
+        )
+    )["task"]
+    assert upright.energy_target == pytest.approx(6 * g, rel=1e-12)
+    hanging = upright._kinematics.evaluate(_state(math.pi, 0.0))[1]
+    assert float(hanging) == pytest.approx(2 * g, rel=1e-12)
+    x = torch.stack([_state(math.pi, 0.0), _state(0.0, 0.0)])
+    error = upright.errors(x)["energy"]
+    torch.testing.assert_close(error, torch.tensor([(4 * g) ** 2, 0.0], dtype=torch.float64))

@@ -11,9 +11,16 @@ prints the tip's RMS distance over the last 2 s and the share of rollouts below 
 0.2 m, i.e. the success rate an ideal balancing phase could reach.
 
 ``ilqr``: iLQR (finite-difference linearisations of the control step, controls squashed by
-tanh into the ctrlrange) of the task's cost from hanging down over the task's horizon, from a
-small sinusoidal initial control: the local optimum a gradient-based trajectory optimiser
-reaches on the same cost.
+tanh into the ctrlrange) of a task cost from hanging down over the horizon, from a sinusoidal
+initial control (``--amplitude``, ``--period``): the local optimum a gradient-based trajectory
+optimiser reaches on the same cost. The cost mirrors RobotTask's keys: the tip (``--weight``),
+velocity (``--velocity-weight``, on the last ``--velocity-steps``) and unwrapped joint
+(``--joint-weight``) costs on the last ``--window`` states, × ``--final-scale`` on the last
+``--final-steps``. With ``--samples``, iLQR's time-varying feedback law is then run from the
+task's x_0 under the noise σ_w (``--sigma``) and scored by the success test.
+
+    python tools/acrobot_reference.py ilqr --sigma 0.05 --iterations 300 --samples 50 \
+        --window 20 --velocity-weight 2
 
 ``closeness``: how near a trained run's final mean policy gets (evaluation rollouts under the
 control noise): the tip's RMS distance over the success window, its closest approach over the
