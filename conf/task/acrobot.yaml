@@ -4,7 +4,9 @@
 # the joint velocities as MuJoCo MPC's acrobot task has (weights 50 : 1 there, 100 : 2 here),
 # and the paper's success test on the final states (docs/algorithm.md §5): the tip within
 # 0.2 m RMS of the target over the last 20 states (2 s). Needs dm_control installed
-# (pip install 'pireps_torch[robots]'); docs/robots.md.
+# (pip install 'pireps_torch[robots]'); docs/robots.md. No PI-REPS run catches and holds
+# it yet: final-window weights (velocity_steps, final_steps/final_scale), an energy cost
+# (energy_target, energy_weight) and a mixture policy were tried there, with numbers.
 defaults:
   - mujoco
   - _self_
