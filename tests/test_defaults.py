@@ -148,6 +148,9 @@ def test_the_scheduled_config_with_no_schedule_is_the_paper_config():
         "schedule_to": 1,
         "centred_pooling": False,
         "raw_pooled_covariance": False,
+        "time_pooling_final": None,
+        "centred_pooling_final": None,
+        "pooling_switch": 1,
     }
     assert isinstance(instantiate(_algorithm("algorithm=pireps_scheduled")), ScheduledPIREPS)
     centred = _algorithm("algorithm=pireps_centred")
@@ -161,6 +164,9 @@ def test_the_scheduled_config_with_no_schedule_is_the_paper_config():
         "schedule_to": 1,
         "centred_pooling": True,
         "raw_pooled_covariance": False,
+        "time_pooling_final": None,
+        "centred_pooling_final": None,
+        "pooling_switch": 1,
     }
 
 
@@ -251,3 +257,34 @@ def test_raw_pooled_covariance_changes_the_exploration_only():
     assert torch.equal(a["gain"], b["gain"]) and torch.equal(a["offset"], b["offset"])
     trace = lambda cov: torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1)  # noqa: E731 - local
     assert (trace(b["cov"]) >= trace(a["cov"]) - 1e-9).all()
+
+
+def test_a_pooling_switch_runs_the_final_pooling_from_its_iteration_on():
+    """Before ``pooling_switch`` the updates are those of the initial pooling, bit for bit;
+    from it on each update is the final pooling's update of the same samples and policy."""
+    switch = {"time_pooling": 2, "time_pooling_final": 1, "centred_pooling_final": True}
+    early = ScheduledPIREPS(num_samples=60, pooling_switch=4, **switch)
+    assert [early.pooling_at(i) for i in (1, 3, 4, 9)] == [
+        (2, False),
+        (2, False),
+        (1, True),
+        (1, True),
+    ]
+    plain, _, _ = _updates(ScheduledPIREPS(num_samples=60, time_pooling=2), 3)
+    switched, history, _ = _updates(early, 3)
+    assert all(torch.equal(plain[k], switched[k]) for k in plain)
+    assert [m["policy/time_pooling"] for m in history] == [2, 2, 2]
+    # at the switch: the same update as an algorithm that runs the final pooling throughout
+    task = SwingUpTask(horizon=12, reward_steps=5)
+    policies = [LinearGaussianPolicy.for_task(task) for _ in range(2)]
+    traj = rollout(task, policies[0], 60, generator=torch.Generator().manual_seed(5))
+    final = ScheduledPIREPS(num_samples=60, time_pooling=1, centred_pooling=True)
+    at_switch = ScheduledPIREPS(num_samples=60, pooling_switch=1, **switch)
+    _, metrics = at_switch.update(task, policies[0], traj, at_switch.init_state())
+    final.update(task, policies[1], traj, final.init_state())
+    a, b = (p.state_dict() for p in policies)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (metrics["policy/time_pooling"], metrics["policy/centred_pooling"]) == (1, 1)
+    assert (at_switch.time_pooling, at_switch.centred_pooling) == (2, False)  # left as built
+    with pytest.raises(ConfigError, match="time_pooling_final"):
+        ScheduledPIREPS(time_pooling_final=-1)

@@ -12,3 +12,6 @@ schedule_from: 1          # last iteration at the initial N and ε
 schedule_to: 1            # first iteration at the final N and ε
 centred_pooling: false   # with time_pooling: pool each step's deviations from its own weighted means (docs/defaults.md)
 raw_pooled_covariance: false  # with centred_pooling: the exploration covariance from the raw pooled samples
+time_pooling_final: null      # h from iteration pooling_switch on (null: time_pooling throughout)
+centred_pooling_final: null   # centred_pooling from pooling_switch on (null: centred_pooling throughout)
+pooling_switch: 1             # first iteration at the final pooling

@@ -5,7 +5,10 @@ Beyond the paper (docs/defaults.md). Each update is the paper's PI-REPS update
 (docs/algorithm.md §2, with whatever `PIREPS` options are set) at the iteration's N and ε:
 before ``schedule_from`` the initial values (``num_samples``, ``kl_bound``), from
 ``schedule_to`` on the final ones, linear in between (N rounded to an integer). With both
-final values ``None`` and ``centred_pooling`` off it is `PIREPS` exactly.
+final values ``None`` and ``centred_pooling`` off it is `PIREPS` exactly. The pooling can
+change once, at iteration ``pooling_switch``: from ``time_pooling`` / ``centred_pooling`` to
+``time_pooling_final`` / ``centred_pooling_final`` (None: unchanged), e.g. plain pooling early
+for its fast learning and an unbiased fit at the end.
 """
 
 from __future__ import annotations
@@ -63,6 +66,11 @@ class ScheduledPIREPS(PIREPS):
             deviations from its own weighted means (`pool_over_time_centred`) instead of its
             raw samples, so that the change of the nominal state and control across the 2h+1
             steps does not enter the fitted gains as a spurious feedback.
+        time_pooling_final: h from iteration ``pooling_switch`` on (None: ``time_pooling``
+            always).
+        centred_pooling_final: ``centred_pooling`` from iteration ``pooling_switch`` on
+            (None: ``centred_pooling`` always).
+        pooling_switch: first iteration (1-based) at the final pooling.
         raw_pooled_covariance: with ``centred_pooling``, refit the exploration covariance
             from the raw pooled samples (`pool_over_time`) around the centred fit's means:
             the covariance then holds the drift across the 2h+1 steps, as plain pooling's
@@ -80,6 +88,9 @@ class ScheduledPIREPS(PIREPS):
         schedule_to: int = 1,
         centred_pooling: bool = False,
         raw_pooled_covariance: bool = False,
+        time_pooling_final: int | None = None,
+        centred_pooling_final: bool | None = None,
+        pooling_switch: int = 1,
         **pireps: Any,
     ) -> None:
         super().__init__(**pireps)
@@ -89,6 +100,11 @@ class ScheduledPIREPS(PIREPS):
             check_int_at_least("num_samples_final", num_samples_final, 2)
         if kl_bound_final is not None:
             check_positive("kl_bound_final", kl_bound_final)
+        if time_pooling_final is not None:
+            check_int_at_least("time_pooling_final", time_pooling_final, 0)
+        if centred_pooling_final is not None:
+            check_bool("centred_pooling_final", centred_pooling_final)
+        check_int_at_least("pooling_switch", pooling_switch, 1)
         check_int_at_least("schedule_from", schedule_from, 1)
         check_int_at_least("schedule_to", schedule_to, 1)
         if schedule_to < schedule_from:
@@ -100,6 +116,9 @@ class ScheduledPIREPS(PIREPS):
         self.schedule_from, self.schedule_to = schedule_from, schedule_to
         self.centred_pooling = centred_pooling
         self.raw_pooled_covariance = raw_pooled_covariance
+        self.time_pooling_final = None if time_pooling_final is None else int(time_pooling_final)
+        self.centred_pooling_final = centred_pooling_final
+        self.pooling_switch = pooling_switch
 
     def check_policy(self, policy: Policy) -> None:
         """`PIREPS.check_policy`, and ``raw_pooled_covariance`` needs the step means and the
@@ -135,21 +154,35 @@ class ScheduledPIREPS(PIREPS):
         n0, n1 = self.num_samples, self.num_samples_final
         return round(n0 + self._progress(iteration) * (n1 - n0))
 
+    def pooling_at(self, iteration: int) -> tuple[int, bool]:
+        """h and whether the pooling is centred, at ``iteration`` (1-based)."""
+        if iteration < self.pooling_switch:
+            return self.time_pooling, self.centred_pooling
+        h = self.time_pooling if self.time_pooling_final is None else self.time_pooling_final
+        centred = self.centred_pooling_final
+        return h, self.centred_pooling if centred is None else centred
+
     def init_state(self) -> ScheduledState:
         return ScheduledState()
 
     def update(
         self, task: Task, policy: Policy, trajectories: Trajectories, state: ScheduledState
     ) -> tuple[ScheduledState, dict[str, float]]:
-        """`PIREPS.update` at this iteration's ε; logs ``dual/kl_bound`` and
-        ``dual/num_samples``."""
+        """`PIREPS.update` at this iteration's ε and pooling; logs ``dual/kl_bound``,
+        ``dual/num_samples`` and, with a pooling switch, ``policy/time_pooling`` and
+        ``policy/centred_pooling``."""
         iteration = state.updates + 1
-        initial = self.kl_bound
+        initial = self.kl_bound, self.time_pooling, self.centred_pooling
         self.kl_bound = self.kl_bound_at(iteration)
+        self.time_pooling, self.centred_pooling = self.pooling_at(iteration)
         try:
             new_state, metrics = super().update(task, policy, trajectories, state)
         finally:
-            self.kl_bound = initial
+            self.kl_bound, self.time_pooling, self.centred_pooling = initial
+        if self.time_pooling_final is not None or self.centred_pooling_final is not None:
+            h, centred = self.pooling_at(iteration)
+            metrics["policy/time_pooling"] = float(h)
+            metrics["policy/centred_pooling"] = float(centred)
         metrics["dual/kl_bound"] = self.kl_bound_at(iteration)
         metrics["dual/num_samples"] = float(trajectories.num_samples)
         return replace(new_state, updates=iteration), metrics
