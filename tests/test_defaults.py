@@ -288,3 +288,29 @@ def test_a_pooling_switch_runs_the_final_pooling_from_its_iteration_on():
     assert (at_switch.time_pooling, at_switch.centred_pooling) == (2, False)  # left as built
     with pytest.raises(ConfigError, match="time_pooling_final"):
         ScheduledPIREPS(time_pooling_final=-1)
+
+
+def test_the_default_job_pools_plainly_then_centred_for_its_last_50_iterations():
+    """`pireps-train` with no arguments: the paper's PI-REPS plus time pooling h = 2, centred
+    from iteration 151 of 200 on (docs/defaults.md); every other option off."""
+    cfg = compose_config()
+    own = {k: v for k, v in _algorithm().items() if k not in PAPER or PAPER[k] != v}
+    assert own == {
+        "_target_": "pireps_torch.algorithms.ScheduledPIREPS",
+        "time_pooling": 2,
+        "num_samples_final": None,
+        "kl_bound_final": None,
+        "schedule_from": 1,
+        "schedule_to": 1,
+        "centred_pooling": False,
+        "raw_pooled_covariance": False,
+        "time_pooling_final": None,
+        "centred_pooling_final": True,
+        "pooling_switch": 151,
+    }
+    assert (cfg.iterations, cfg.eval_every, cfg.eval_samples) == (200, 50, 1000)
+    assert cfg.iterations - _algorithm()["pooling_switch"] + 1 == 50
+    algorithm = instantiate(_algorithm())
+    assert [algorithm.pooling_at(i) for i in (1, 150, 151, 200)] == [
+        (2, False), (2, False), (2, True), (2, True)
+    ]  # fmt: skip
