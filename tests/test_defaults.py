@@ -286,13 +286,21 @@ def test_a_pooling_switch_runs_the_final_pooling_from_its_iteration_on():
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (metrics["policy/time_pooling"], metrics["policy/centred_pooling"]) == (1, 1)
     assert (at_switch.time_pooling, at_switch.centred_pooling) == (2, False)  # left as built
+    # a switch to h = 0 is the paper's update from then on
+    to_paper = ScheduledPIREPS(num_samples=60, time_pooling=2, time_pooling_final=0)
+    paper = [LinearGaussianPolicy.for_task(task) for _ in range(2)]
+    to_paper.update(task, paper[0], traj, to_paper.init_state())
+    PIREPS(num_samples=60).update(task, paper[1], traj, PIREPS().init_state())
+    a, b = (p.state_dict() for p in paper)
+    assert all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(ConfigError, match="time_pooling_final"):
         ScheduledPIREPS(time_pooling_final=-1)
 
 
-def test_the_default_job_pools_plainly_then_centred_for_its_last_50_iterations():
-    """`pireps-train` with no arguments: the paper's PI-REPS plus time pooling h = 2, centred
-    from iteration 151 of 200 on (docs/defaults.md); every other option off."""
+def test_the_default_job_pools_then_runs_the_papers_fit_for_its_last_50_iterations():
+    """`pireps-train` with no arguments: the paper's PI-REPS plus time pooling h = 2 up to
+    iteration 150 of 200, the paper's own-step fit (h = 0) from 151 on (docs/defaults.md);
+    every other option off."""
     cfg = compose_config()
     own = {k: v for k, v in _algorithm().items() if k not in PAPER or PAPER[k] != v}
     assert own == {
@@ -304,13 +312,13 @@ def test_the_default_job_pools_plainly_then_centred_for_its_last_50_iterations()
         "schedule_to": 1,
         "centred_pooling": False,
         "raw_pooled_covariance": False,
-        "time_pooling_final": None,
-        "centred_pooling_final": True,
+        "time_pooling_final": 0,
+        "centred_pooling_final": None,
         "pooling_switch": 151,
     }
     assert (cfg.iterations, cfg.eval_every, cfg.eval_samples) == (200, 50, 1000)
     assert cfg.iterations - _algorithm()["pooling_switch"] + 1 == 50
     algorithm = instantiate(_algorithm())
     assert [algorithm.pooling_at(i) for i in (1, 150, 151, 200)] == [
-        (2, False), (2, False), (2, True), (2, True)
+        (2, False), (2, False), (0, False), (0, False)
     ]  # fmt: skip
