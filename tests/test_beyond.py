@@ -227,8 +227,8 @@ def test_beyond_config_composes_to_the_options():
     assert algorithm.entropy_loss_bound == 0.05 and algorithm.time_pooling == 2
     pooled = build(_compose("algorithm=pireps_pooled"))["algorithm"]
     assert pooled.entropy_loss_bound is None and pooled.time_pooling == 2
-    default = build(_compose())["algorithm"]
-    assert default.entropy_loss_bound is None and default.time_pooling == 0
+    paper = build(_compose("algorithm=pireps_paper"))["algorithm"]
+    assert paper.entropy_loss_bound is None and paper.time_pooling == 0
 
 
 @pytest.mark.parametrize(

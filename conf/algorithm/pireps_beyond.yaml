@@ -1,6 +1,6 @@
 # Step-based PI-REPS with two options beyond the paper (docs/beyond.md): a bound on the
 # entropy loss of the exploration per update, and a fit of each step's policy that pools
-# the weighted samples of the neighbouring steps. Everything else as algorithm/pireps; the
+# the weighted samples of the neighbouring steps. Everything else as algorithm/pireps_paper; the
 # dual is the paper's, its identities checked after every solve.
 defaults:
   - pireps_paper

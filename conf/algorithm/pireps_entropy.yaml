@@ -1,5 +1,5 @@
 # Step-based PI-REPS with a bound on the entropy loss of the exploration per update
-# (beyond the paper, docs/beyond.md). Everything else as algorithm/pireps.
+# (beyond the paper, docs/beyond.md). Everything else as algorithm/pireps_paper.
 defaults:
   - pireps_paper
   - _self_

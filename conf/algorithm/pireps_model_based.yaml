@@ -1,6 +1,6 @@
 # Model-based PI-REPS (docs/algorithm.md §4, paper §4.1 / Fig. 4b): a learned model of the system
 # (algorithm/model: linear, the paper's time-varying linear-Gaussian models, or ensemble, an
-# MLP ensemble), a full PI-REPS (algorithm.pireps: every key of algorithm/pireps) on virtual
+# MLP ensemble), a full PI-REPS (algorithm.pireps: every key of algorithm/pireps_paper) on virtual
 # rollouts from it. Each iteration (= one model fit) collects real rollouts (initial_rollouts
 # at the first, rollouts_per_iteration after); train/samples counts them.
 # Keys are PIREPSModelBased's constructor arguments.

@@ -1,7 +1,8 @@
 # Step-based PI-REPS with a schedule of N and ε over the iterations (beyond the paper,
 # docs/defaults.md): num_samples / kl_bound up to iteration schedule_from, the final
 # values from schedule_to on, linear in between. Keys are ScheduledPIREPS's arguments
-# (PIREPS's and the schedule's); with both finals null it is algorithm/pireps_paper.
+# (PIREPS's and the schedule's); with every final null and centred_pooling off it is
+# algorithm/pireps_paper.
 defaults:
   - pireps_paper
   - _self_
