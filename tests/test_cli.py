@@ -97,7 +97,8 @@ def test_every_algorithm_and_policy_config_builds(algorithm, policy):
         ("task.dtype=int8", "task.dtype must be one of ['float32', 'float64'], got 'int8'"),
         (
             "+algorithm.klbound=0.5",
-            "algorithm.klbound is not a setting of pireps_torch.algorithms.PIREPS; allowed: num_samples, kl_bound,",
+            "algorithm.klbound is not a setting of pireps_torch.algorithms.ScheduledPIREPS; allowed: "
+            "num_samples_final, kl_bound_final,",
         ),
         (
             "policy._target_=pireps_torch.policies.Nope",

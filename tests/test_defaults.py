@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from pireps_torch.algorithms import PIREPS, ScheduledPIREPS, pool_over_time
 from pireps_torch.algorithms.scheduled import pool_over_time_centred
+from pireps_torch.distributed import accepts_group
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask
@@ -322,3 +323,42 @@ def test_the_default_job_pools_then_runs_the_papers_fit_for_its_last_50_iteratio
     assert [algorithm.pooling_at(i) for i in (1, 150, 151, 200)] == [
         (2, False), (2, False), (0, False), (0, False)
     ]  # fmt: skip
+
+
+class _Mirror:
+    """Two processes holding the same samples (each with half of every weight)."""
+
+    rank, size = 0, 2
+
+    def sum(self, x):
+        return 2 * x
+
+    def max(self, x):
+        return x
+
+    def broadcast(self, x):
+        return x
+
+
+@pytest.mark.parametrize("raw_pooled_covariance", [False, True])
+def test_centred_pooling_over_processes_is_the_one_process_fit(raw_pooled_covariance):
+    """A data-parallel run takes ScheduledPIREPS (its update takes ``group``), and the centred
+    fit's means and normalisation are over all processes: two processes with the same samples
+    at half weight fit the one-process policy."""
+    algorithm = ScheduledPIREPS(
+        num_samples=60,
+        time_pooling=2,
+        centred_pooling=True,
+        raw_pooled_covariance=raw_pooled_covariance,
+    )
+    assert accepts_group(algorithm.update)
+    task = SwingUpTask(horizon=12, reward_steps=5)
+    policies = [LinearGaussianPolicy.for_task(task) for _ in range(2)]
+    traj = rollout(task, policies[0], 60, generator=torch.Generator().manual_seed(5))
+    weights = torch.rand(12, 60, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    weights = weights / weights.sum(-1, keepdim=True)
+    algorithm.fit_policy(task, policies[0], traj, weights)
+    algorithm.fit_policy(task, policies[1], traj, weights / 2, group=_Mirror())
+    a, b = (p.state_dict() for p in policies)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-10, atol=1e-10)

@@ -25,12 +25,13 @@ from pireps_torch.algorithms.pireps import (
     own_step_covariance,
     pool_over_time,
 )
-from pireps_torch.distributed import LOCAL, SampleGroup
+from pireps_torch.distributed import LOCAL, SampleGroup, broadcast_module_state
 from pireps_torch.gaussian import weighted_scatter
 from pireps_torch.policies.base import (
     HasExplorationCovariance,
     HasStepMeans,
     Policy,
+    check_fit_accepts_group,
     require_capability,
 )
 from pireps_torch.rollout import Trajectories
@@ -166,17 +167,23 @@ class ScheduledPIREPS(PIREPS):
         return ScheduledState()
 
     def update(
-        self, task: Task, policy: Policy, trajectories: Trajectories, state: ScheduledState
+        self,
+        task: Task,
+        policy: Policy,
+        trajectories: Trajectories,
+        state: ScheduledState,
+        *,
+        group: SampleGroup = LOCAL,
     ) -> tuple[ScheduledState, dict[str, float]]:
         """`PIREPS.update` at this iteration's ε and pooling; logs ``dual/kl_bound``,
         ``dual/num_samples`` and, with a pooling switch, ``policy/time_pooling`` and
-        ``policy/centred_pooling``."""
+        ``policy/centred_pooling``. ``group``: as `PIREPS.update`'s."""
         iteration = state.updates + 1
         initial = self.kl_bound, self.time_pooling, self.centred_pooling
         self.kl_bound = self.kl_bound_at(iteration)
         self.time_pooling, self.centred_pooling = self.pooling_at(iteration)
         try:
-            new_state, metrics = super().update(task, policy, trajectories, state)
+            new_state, metrics = super().update(task, policy, trajectories, state, group=group)
         finally:
             self.kl_bound, self.time_pooling, self.centred_pooling = initial
         if self.time_pooling_final is not None or self.centred_pooling_final is not None:
@@ -203,21 +210,34 @@ class ScheduledPIREPS(PIREPS):
         dtype = trajectories.states.dtype
         x, u_total = trajectories.states[:-1], trajectories.controls
         weights = weights.to(dtype)
-        pooled = pool_over_time_centred(x, u_total, weights, self.time_pooling)
-        fit_metrics = {f"policy/{k}": v for k, v in policy.fit(*pooled, task.noise_cov).items()}
+        shared = {} if group.size == 1 else {"group": group}
+        if shared:
+            check_fit_accepts_group(policy)
+        pooled = pool_over_time_centred(x, u_total, weights, self.time_pooling, group=group)
+        fitted = policy.fit(*pooled, task.noise_cov, **shared)
+        fit_metrics = {f"policy/{k}": v for k, v in fitted.items()}
         if self.raw_pooled_covariance:
-            raw_x, raw_u, raw_w = pool_over_time(x, u_total, weights, self.time_pooling)
+            raw_x, raw_u, raw_w = pool_over_time(
+                x, u_total, weights, self.time_pooling, group=group
+            )
             residual = raw_u - policy.means(raw_x)
-            policy.fit_exploration(weighted_scatter(residual, raw_w), task.noise_cov)
+            scatter = group.sum(weighted_scatter(residual, raw_w))
+            policy.fit_exploration(scatter, task.noise_cov)
         elif not self.pool_covariance:
-            own = own_step_covariance(policy, x, u_total, weights, task.noise_cov)
+            own = own_step_covariance(policy, x, u_total, weights, task.noise_cov, group=group)
             fit_metrics.update({f"policy/{k}": v for k, v in own.items()})
+        broadcast_module_state(policy, group)
         fit_metrics["time/fit"] = time.perf_counter() - start
         return fit_metrics
 
 
 def pool_over_time_centred(
-    x: torch.Tensor, u_total: torch.Tensor, weights: torch.Tensor, half_width: int
+    x: torch.Tensor,
+    u_total: torch.Tensor,
+    weights: torch.Tensor,
+    half_width: int,
+    *,
+    group: SampleGroup = LOCAL,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """`pool_over_time` of each step's deviations from its own weighted means, moved to the
     target step's means.
@@ -229,14 +249,16 @@ def pool_over_time_centred(
     of x̄_s, ū_s across the steps).
 
     Args:
-        x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1.
+        x: (T, N, n). u_total: (T, N, m). weights: (T, N), rows sum to 1 (over all the
+            processes of ``group``).
+        group: the processes sharing the samples: the means are over all of them.
 
     Returns:
         x (T, (2h+1)N, n), u_total (T, (2h+1)N, m), weights (T, (2h+1)N).
     """
-    x_mean = torch.einsum("tn,tni->ti", weights, x)  # (T, n)
-    u_mean = torch.einsum("tn,tni->ti", weights, u_total)  # (T, m)
+    x_mean = group.sum(torch.einsum("tn,tni->ti", weights, x))  # (T, n)
+    u_mean = group.sum(torch.einsum("tn,tni->ti", weights, u_total))  # (T, m)
     dx, du, pooled_w = pool_over_time(
-        x - x_mean[:, None], u_total - u_mean[:, None], weights, half_width
+        x - x_mean[:, None], u_total - u_mean[:, None], weights, half_width, group=group
     )
     return dx + x_mean[:, None], du + u_mean[:, None], pooled_w
