@@ -149,7 +149,7 @@ def _node(*overrides: str, key: str) -> list:
 @pytest.mark.parametrize(
     ("algorithm", "own"),
     [
-        ("pireps", {}),
+        ("pireps_paper", {}),
         ("pireps_pooled", {"time_pooling": 2}),
         ("pireps_entropy", {"entropy_loss_bound": 0.05}),
         ("pireps_beyond", {"entropy_loss_bound": 0.05, "time_pooling": 2}),
