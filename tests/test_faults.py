@@ -26,6 +26,7 @@ from pireps_torch.validation import ConfigError
 
 LQ = (
     "task=linear_quadratic",
+    "algorithm=pireps_paper",  # the checkpoint tampering below edits PIREPSState
     "task.horizon=12",
     "algorithm.num_samples=48",
     "eval_samples=16",
