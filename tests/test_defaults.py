@@ -16,6 +16,7 @@ from omegaconf import OmegaConf
 
 from pireps_torch.algorithms import PIREPS, ScheduledPIREPS, pool_over_time
 from pireps_torch.algorithms.scheduled import pool_over_time_centred
+from pireps_torch.distributed import accepts_group
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask
@@ -148,6 +149,9 @@ def test_the_scheduled_config_with_no_schedule_is_the_paper_config():
         "schedule_to": 1,
         "centred_pooling": False,
         "raw_pooled_covariance": False,
+        "time_pooling_final": None,
+        "centred_pooling_final": None,
+        "pooling_switch": 1,
     }
     assert isinstance(instantiate(_algorithm("algorithm=pireps_scheduled")), ScheduledPIREPS)
     centred = _algorithm("algorithm=pireps_centred")
@@ -161,6 +165,9 @@ def test_the_scheduled_config_with_no_schedule_is_the_paper_config():
         "schedule_to": 1,
         "centred_pooling": True,
         "raw_pooled_covariance": False,
+        "time_pooling_final": None,
+        "centred_pooling_final": None,
+        "pooling_switch": 1,
     }
 
 
@@ -251,3 +258,107 @@ def test_raw_pooled_covariance_changes_the_exploration_only():
     assert torch.equal(a["gain"], b["gain"]) and torch.equal(a["offset"], b["offset"])
     trace = lambda cov: torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1)  # noqa: E731 - local
     assert (trace(b["cov"]) >= trace(a["cov"]) - 1e-9).all()
+
+
+def test_a_pooling_switch_runs_the_final_pooling_from_its_iteration_on():
+    """Before ``pooling_switch`` the updates are those of the initial pooling, bit for bit;
+    from it on each update is the final pooling's update of the same samples and policy."""
+    switch = {"time_pooling": 2, "time_pooling_final": 1, "centred_pooling_final": True}
+    early = ScheduledPIREPS(num_samples=60, pooling_switch=4, **switch)
+    assert [early.pooling_at(i) for i in (1, 3, 4, 9)] == [
+        (2, False),
+        (2, False),
+        (1, True),
+        (1, True),
+    ]
+    plain, _, _ = _updates(ScheduledPIREPS(num_samples=60, time_pooling=2), 3)
+    switched, history, _ = _updates(early, 3)
+    assert all(torch.equal(plain[k], switched[k]) for k in plain)
+    assert [m["policy/time_pooling"] for m in history] == [2, 2, 2]
+    # at the switch: the same update as an algorithm that runs the final pooling throughout
+    task = SwingUpTask(horizon=12, reward_steps=5)
+    policies = [LinearGaussianPolicy.for_task(task) for _ in range(2)]
+    traj = rollout(task, policies[0], 60, generator=torch.Generator().manual_seed(5))
+    final = ScheduledPIREPS(num_samples=60, time_pooling=1, centred_pooling=True)
+    at_switch = ScheduledPIREPS(num_samples=60, pooling_switch=1, **switch)
+    _, metrics = at_switch.update(task, policies[0], traj, at_switch.init_state())
+    final.update(task, policies[1], traj, final.init_state())
+    a, b = (p.state_dict() for p in policies)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (metrics["policy/time_pooling"], metrics["policy/centred_pooling"]) == (1, 1)
+    assert (at_switch.time_pooling, at_switch.centred_pooling) == (2, False)  # left as built
+    # a switch to h = 0 is the paper's update from then on
+    to_paper = ScheduledPIREPS(num_samples=60, time_pooling=2, time_pooling_final=0)
+    paper = [LinearGaussianPolicy.for_task(task) for _ in range(2)]
+    to_paper.update(task, paper[0], traj, to_paper.init_state())
+    PIREPS(num_samples=60).update(task, paper[1], traj, PIREPS().init_state())
+    a, b = (p.state_dict() for p in paper)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(ConfigError, match="time_pooling_final"):
+        ScheduledPIREPS(time_pooling_final=-1)
+
+
+def test_the_default_job_pools_then_runs_the_papers_fit_for_its_last_50_iterations():
+    """`pireps-train` with no arguments: the paper's PI-REPS plus time pooling h = 2 up to
+    iteration 150 of 200, the paper's own-step fit (h = 0) from 151 on (docs/defaults.md);
+    every other option off."""
+    cfg = compose_config()
+    own = {k: v for k, v in _algorithm().items() if k not in PAPER or PAPER[k] != v}
+    assert own == {
+        "_target_": "pireps_torch.algorithms.ScheduledPIREPS",
+        "time_pooling": 2,
+        "num_samples_final": None,
+        "kl_bound_final": None,
+        "schedule_from": 1,
+        "schedule_to": 1,
+        "centred_pooling": False,
+        "raw_pooled_covariance": False,
+        "time_pooling_final": 0,
+        "centred_pooling_final": None,
+        "pooling_switch": 151,
+    }
+    assert (cfg.iterations, cfg.eval_every, cfg.eval_samples) == (200, 50, 1000)
+    assert cfg.iterations - _algorithm()["pooling_switch"] + 1 == 50
+    algorithm = instantiate(_algorithm())
+    assert [algorithm.pooling_at(i) for i in (1, 150, 151, 200)] == [
+        (2, False), (2, False), (0, False), (0, False)
+    ]  # fmt: skip
+
+
+class _Mirror:
+    """Two processes holding the same samples (each with half of every weight)."""
+
+    rank, size = 0, 2
+
+    def sum(self, x):
+        return 2 * x
+
+    def max(self, x):
+        return x
+
+    def broadcast(self, x):
+        return x
+
+
+@pytest.mark.parametrize("raw_pooled_covariance", [False, True])
+def test_centred_pooling_over_processes_is_the_one_process_fit(raw_pooled_covariance):
+    """A data-parallel run takes ScheduledPIREPS (its update takes ``group``), and the centred
+    fit's means and normalisation are over all processes: two processes with the same samples
+    at half weight fit the one-process policy."""
+    algorithm = ScheduledPIREPS(
+        num_samples=60,
+        time_pooling=2,
+        centred_pooling=True,
+        raw_pooled_covariance=raw_pooled_covariance,
+    )
+    assert accepts_group(algorithm.update)
+    task = SwingUpTask(horizon=12, reward_steps=5)
+    policies = [LinearGaussianPolicy.for_task(task) for _ in range(2)]
+    traj = rollout(task, policies[0], 60, generator=torch.Generator().manual_seed(5))
+    weights = torch.rand(12, 60, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    weights = weights / weights.sum(-1, keepdim=True)
+    algorithm.fit_policy(task, policies[0], traj, weights)
+    algorithm.fit_policy(task, policies[1], traj, weights / 2, group=_Mirror())
+    a, b = (p.state_dict() for p in policies)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-10, atol=1e-10)

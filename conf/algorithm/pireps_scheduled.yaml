@@ -1,7 +1,8 @@
 # Step-based PI-REPS with a schedule of N and ε over the iterations (beyond the paper,
 # docs/defaults.md): num_samples / kl_bound up to iteration schedule_from, the final
 # values from schedule_to on, linear in between. Keys are ScheduledPIREPS's arguments
-# (PIREPS's and the schedule's); with both finals null it is algorithm/pireps_paper.
+# (PIREPS's and the schedule's); with every final null and centred_pooling off it is
+# algorithm/pireps_paper.
 defaults:
   - pireps_paper
   - _self_
@@ -12,3 +13,6 @@ schedule_from: 1          # last iteration at the initial N and ε
 schedule_to: 1            # first iteration at the final N and ε
 centred_pooling: false   # with time_pooling: pool each step's deviations from its own weighted means (docs/defaults.md)
 raw_pooled_covariance: false  # with centred_pooling: the exploration covariance from the raw pooled samples
+time_pooling_final: null      # h from iteration pooling_switch on (null: time_pooling throughout)
+centred_pooling_final: null   # centred_pooling from pooling_switch on (null: centred_pooling throughout)
+pooling_switch: 1             # first iteration at the final pooling
