@@ -1,11 +1,12 @@
-"""The three policy families side by side on the default job, several seeds.
+"""The three policy families side by side on the paper's double-link job, several seeds.
 
     OMP_NUM_THREADS=1 python tools/policy_comparison.py [--seeds 0 1 2]
         [--policies linear_gaussian mlp mixture] [--out comparison.json] [overrides ...]
 
-Each run is exactly ``pireps-train policy=<name> seed=<s> [overrides]`` (the same Hydra
-config, built by `pireps_torch.cli.build`, trained by `Trainer`; outputs under a temporary
-directory): double-link swing-up, step-based PI-REPS, N = 800, 100 iterations, evaluation on
+Each run is exactly ``pireps-train algorithm=pireps_paper iterations=100 eval_every=10
+policy=<name> seed=<s> [overrides]`` (the same Hydra config, built by `pireps_torch.cli.build`,
+trained by `Trainer`; outputs under a temporary directory): double-link swing-up, the paper's
+step-based PI-REPS, N = 800, 100 iterations, evaluation on
 1000 noisy rollouts of the deterministic controller every 10 iterations (docs/algorithm.md §5).
 Prints a markdown table: final balance error and success rate, the first evaluated
 iteration that meets the targets (balance error ≤ 0.15 rad and success ≥ 80%), wall time and
@@ -27,6 +28,9 @@ from pireps_torch.cli import build
 from pireps_torch.trainer import Trainer
 
 BALANCE_TARGET, SUCCESS_TARGET = 0.15, 0.80
+# The job the comparison was measured on (docs/policies.md): the paper's algorithm, not the
+# default job's pooling schedule; overrides given on the command line come after it.
+PAPER_JOB = ["algorithm=pireps_paper", "iterations=100", "eval_every=10", "progress=false"]
 
 
 def run_one(policy: str, seed: int, overrides: list[str], root: Path) -> dict:
@@ -110,7 +114,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for policy in args.policies:
             for seed in args.seeds:
-                rows.append(run_one(policy, seed, ["progress=false", *args.overrides], Path(tmp)))
+                rows.append(run_one(policy, seed, [*PAPER_JOB, *args.overrides], Path(tmp)))
                 print(json.dumps(rows[-1]), flush=True)
     print(table(rows))
     if args.out is not None:
