@@ -9,6 +9,10 @@ replicated moments; one broadcast per iteration makes it process 0's bits everyw
 the decisions taken from it cannot differ between processes (a linear solve, exp or log
 of the same inputs may round differently on different CPUs) and every process calls the
 same collectives in the same order.
+
+The iterate is (u, β) with u = ν θ̃, so that z = (Ā − uᵀφ)/ν: G is a perspective function,
+jointly convex in (u, ν), and u stays O(1) where θ̃ grows like 1/ν at low temperatures
+(`objective.newton_system`). Each step changes β by at most MAX_BETA_STEP.
 """
 
 from __future__ import annotations
@@ -25,6 +29,13 @@ from pireps_torch.algorithms.dual.objective import (
 )
 from pireps_torch.algorithms.dual.problem import BETA_MAX, Problem
 from pireps_torch.distributed import SampleGroup
+
+# The largest change of the log-temperature β in one Newton step (a factor e^0.5 in η): far
+# from the solution the quadratic model in β is poor (the weights change exponentially with
+# it). Measured on the 70 step duals of every third iteration of a seeded default run:
+# 0.5 gives mean 9.7 / max 34 iterations per problem and almost no rejected steps, against
+# 18.8 / 101 without a limit in (θ̃, β); 0.25 and 1 take more.
+MAX_BETA_STEP = 0.5
 
 
 def _drop_rows(t: torch.Tensor, keep: torch.Tensor, in_place: bool) -> torch.Tensor:
@@ -91,14 +102,15 @@ def solve_newton(
     # compaction can move rows in place.
     design = p.augmented().transpose(-1, -2).contiguous()
     beta_min, inv_scale = p.beta_min, 1.0 / p.scale
-    theta = theta_out.clone() if theta0 is None else theta0.clone()
     beta = beta0.clone()
+    nu = temperature(inv_scale, beta)
+    nu_out = nu.clone()
+    theta = theta_out.clone() if theta0 is None else theta0 * nu[:, None]  # u = ν θ̃
     damping = p.phi.new_full((batch,), 1e-4)
     eye = torch.eye(k + 1, dtype=theta.dtype, device=theta.device)
     buffer = torch.empty_like(design)
 
-    nu = temperature(inv_scale, beta)
-    top, gram = moments(design, column_logits(design, theta, nu), group, buffer)
+    top, gram = moments(design, column_logits(design, theta / nu[:, None], nu), group, buffer)
     value = objective_from_moments(top, gram, nu, kl_bound, num)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
     converged = torch.zeros(batch, dtype=torch.bool, device=device)  # done by the stopping test
@@ -121,7 +133,7 @@ def solve_newton(
             top, gram = current
             trial = None
             break
-        new_theta, new_beta = _step(grad, hess, theta, beta, beta_min, damping, eye, k)
+        new_theta, new_beta = _step(grad, hess, theta, beta, beta_min, damping, nu, eye, k)
         new_nu = temperature(inv_scale, new_beta)
         if parallel:  # process 0's state and decisions everywhere
             (
@@ -151,7 +163,7 @@ def solve_newton(
         if done.sum() * 4 >= done.numel():  # compact: drop the finished problems' rows
             finished = index[done]
             theta_out[finished], beta_out[finished] = theta[done], beta[done]
-            converged_out[finished] = converged[done]
+            nu_out[finished], converged_out[finished] = nu[done], converged[done]
             keep = (~done).nonzero().squeeze(-1)
             design = _drop_rows(design, keep, True)
             index, beta_min, inv_scale = index[keep], beta_min[keep], inv_scale[keep]
@@ -160,16 +172,17 @@ def solve_newton(
                 for t in (theta, beta, nu, value, damping, new_theta, new_beta, new_nu, top, gram)
             )
             done, converged, no = done[keep], converged[keep], no[keep]
-        z = column_logits(design, new_theta, new_nu)
+        z = column_logits(design, new_theta / new_nu[:, None], new_nu)
         trial = (new_theta, new_beta, new_nu, *moments(design, z, group, buffer))
     if trial is not None:  # the budget ran out: the last step is taken if it is accepted
-        theta, beta, _, _, _, _ = _accept(
+        theta, beta, nu, _, _, _ = _accept(
             trial, theta, beta, nu, value, damping, done, kl_bound, num
         )
         if parallel:
-            theta, beta = _replicate(group, [], [theta, beta])
-    theta_out[index], beta_out[index], converged_out[index] = theta, beta, converged
-    return theta_out, beta_out, iterations, converged_out
+            theta, beta, nu = _replicate(group, [], [theta, beta, nu])
+    theta_out[index], beta_out[index], nu_out[index] = theta, beta, nu
+    converged_out[index] = converged
+    return theta_out / nu_out[:, None], beta_out, iterations, converged_out  # θ̃ = u / ν
 
 
 def _accept(trial, theta, beta, nu, value, damping, done, kl_bound: float, num: int):
@@ -194,18 +207,25 @@ def _select(accept, trial, top, gram):
     )
 
 
-def _step(grad, hess, theta, beta, beta_min, damping, eye, k: int):
-    """The damped Newton step from (θ̃, β), with β projected onto [β_min, BETA_MAX]."""
+def _step(grad, hess, u, beta, beta_min, damping, nu, eye, k: int):
+    """The damped Newton step from (u, β), at most MAX_BETA_STEP in β, with β projected
+    onto [β_min, BETA_MAX]."""
     # At the floor of β with the gradient pushing further down, fix β (projected step).
     pinned = (beta <= beta_min + 1e-9) & (grad[:, k] > 0)
     grad[:, k] = torch.where(pinned, 0.0, grad[:, k])
     hess[:, k, :k] = torch.where(pinned[:, None], 0.0, hess[:, k, :k])
     hess[:, :k, k] = torch.where(pinned[:, None], 0.0, hess[:, :k, k])
     hess[:, k, k] = torch.where(pinned, 1.0, hess[:, k, k])
+    # The damping scales with the diagonal (Marquardt), with a floor of 1e-9 of the curvature
+    # under uniform weights (whitened φ: Cov = I, so 1/ν in u and e^2β/ν in β), so that it
+    # still shortens the step where all weight sits on one sample and the Hessian vanishes.
+    e = beta.exp()
+    floor = torch.cat([(1.0 / nu)[:, None].expand(-1, k), (e * e / nu)[:, None]], dim=-1)
     diag = torch.diagonal(hess, dim1=-2, dim2=-1).abs()
-    diag = diag + 1e-12 * diag.amax(dim=-1, keepdim=True) + 1e-300
+    diag = torch.maximum(diag + 1e-12 * diag.amax(dim=-1, keepdim=True), 1e-9 * floor) + 1e-300
     step = torch.linalg.solve(hess + damping[:, None, None] * diag[:, :, None] * eye, -grad)
     step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
-    new_theta = theta + step[:, :k]
+    step = step * (MAX_BETA_STEP / step[:, k].abs().clamp_min(MAX_BETA_STEP))[:, None]
+    new_u = u + step[:, :k]
     new_beta = torch.maximum(torch.clamp(beta + step[:, k], max=BETA_MAX), beta_min)
-    return new_theta, new_beta
+    return new_u, new_beta

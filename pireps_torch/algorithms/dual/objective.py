@@ -123,36 +123,42 @@ def identities(
     return (w[:, None, :] @ p.phi).squeeze(-2), kl
 
 
-def derivatives(p: Problem, theta: torch.Tensor, beta: torch.Tensor):
-    """Closed-form gradient and Hessian of G in (θ̃, β) (docs/algorithm.md §2 "Derivatives").
+def derivatives(p: Problem, u: torch.Tensor, beta: torch.Tensor, convex: bool = False):
+    """`newton_system` at (u, β) on the problem's samples (u = ν θ̃).
 
     Returns:
         grad (B, k+1), hess (B, k+1, k+1), the feature residual E_w φ (B, k) and KL (B,).
     """
-    z, nu = logits(p, theta, beta)
+    nu = temperature(1.0 / p.scale, beta)
+    z, _ = logits(p, u / nu[:, None], beta)
     top, gram = moments(p.augmented().transpose(-1, -2), z, p.group)
-    return newton_system(top, gram, theta, beta, nu, p.kl_bound, p.count)
+    return newton_system(top, gram, u, beta, nu, p.kl_bound, p.count, convex)
 
 
 def newton_system(
     top: torch.Tensor,
     gram: torch.Tensor,
-    theta: torch.Tensor,
+    u: torch.Tensor,
     beta: torch.Tensor,
     nu: torch.Tensor,
     kl_bound: float,
     num: int,
+    convex: bool = True,
 ):
-    """Gradient and Hessian of G from `moments` at (θ̃, β), for N = num samples.
+    """Gradient and Hessian of G in (u, β), u = ν θ̃ (z = (Ā − uᵀφ)/ν), from `moments`.
 
-    The weighted Gram matrix Σ_i w_i d_i d_iᵀ of the rows d = [φ, Ā, 1] holds E_w φ, E_w Ā,
-    E_w φφᵀ, E_w φĀ and E_w Ā² at once; KL = E_w z − log mean exp(z) with
-    E_w z = E_w Ā/ν − θ̃ᵀE_w φ.
+    G is the perspective ν·[log mean exp((Ā − uᵀφ)/ν) + ε] of a convex function, jointly
+    convex in (u, ν): ∂G/∂u = −E_w φ, ∂G/∂ν = ε − KL, ∇²G = Cov_w([φ, z]) / ν. With
+    ν = 1/s + e^β the β row and column take the factor e^β, and ∂²G/∂β² gains the term
+    e^β (ε − KL), negative where KL > ε (far from the solution, e.g. at a cold start).
+    ``convex`` drops that term's negative part, so the Hessian stays positive
+    semi-definite and every Newton step is a descent direction; the gradient, and so the
+    stopping test and the solution, are unchanged.
 
     Returns:
         grad (B, k+1), hess (B, k+1, k+1), the feature residual E_w φ (B, k) and KL (B,).
     """
-    k = theta.shape[-1]
+    k = u.shape[-1]
     total = gram[:, k + 1, k + 1]  # Σ e^(z − m)
     second = gram[:, : k + 1, :] / total[:, None, None]  # E_w d dᵀ without the last row
     mean = second[:, :, k + 1]  # [E_w φ, E_w Ā]
@@ -161,17 +167,22 @@ def newton_system(
     cov_phi_a, var_a = cov[:, :k, k], cov[:, k, k]
     e = beta.exp()
     lse = top + torch.log(total)
-    # KL = E_w z − (lse − log N), E_w z = E_w Ā/ν − θ̃ᵀ E_w φ
-    theta_mean = (theta * mean_phi).sum(dim=-1)
-    kl = mean[:, k] / nu - theta_mean - (lse - math.log(num))
-    g_nu = kl_bound - kl - theta_mean
-    h_tn = e[:, None] * (-mean_phi + cov_phi_a / nu[:, None])
+    # KL = E_w z − (lse − log N), E_w z = (E_w Ā − uᵀ E_w φ)/ν
+    kl = (mean[:, k] - (u * mean_phi).sum(dim=-1)) / nu - (lse - math.log(num))
+    g_nu = kl_bound - kl
+    cov_u = (cov[:, :k, :k] @ u[:, :, None]).squeeze(-1)  # Cov_w(φ) u
+    cov_phi_z = (cov_phi_a - cov_u) / nu[:, None]  # Cov_w(φ, z)
+    var_z = (var_a - 2 * (u * cov_phi_a).sum(dim=-1) + (u * cov_u).sum(dim=-1)) / nu**2
+    curvature = e * g_nu
+    if convex:
+        curvature = curvature.clamp_min(0.0)
 
-    grad = torch.cat([-nu[:, None] * mean_phi, (e * g_nu)[:, None]], dim=-1)
-    hess = cov * nu[:, None, None]  # the θ̃θ̃ block is ν Cov_w φ; the β row and column:
-    hess[:, :k, k] = h_tn
-    hess[:, k, :k] = h_tn
-    hess[:, k, k] = e * e * var_a / nu**3 + e * g_nu
+    grad = torch.cat([-mean_phi, (e * g_nu)[:, None]], dim=-1)
+    hess = cov / nu[:, None, None]  # the uu block is Cov_w φ / ν; the β row and column:
+    h_ub = (e / nu)[:, None] * cov_phi_z
+    hess[:, :k, k] = h_ub
+    hess[:, k, :k] = h_ub
+    hess[:, k, k] = e * e * var_z.clamp_min(0.0) / nu + curvature
     return grad, hess, mean_phi, kl
 
 
