@@ -8,6 +8,7 @@ x_0) problem, and refits the policy to (x_t, ũ_t) with the resulting weights.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -355,6 +356,7 @@ def weighted_ml_update(
     time_pooling: int = 0,
     pool_covariance: bool = True,
     group: SampleGroup = LOCAL,
+    pooling: Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]] | None = None,
 ) -> dict[str, float]:
     """Refit ``policy`` in place to the pairs (x_t, ũ_t) with weights w_t (docs/algorithm.md §2 step 5).
 
@@ -366,6 +368,8 @@ def weighted_ml_update(
         time_pooling: h; > 0 fits step t to the samples of t−h … t+h (`pool_over_time`).
         pool_covariance: False refits each step's exploration covariance from its own
             samples around the pooled mean (`own_step_covariance`).
+        pooling: how steps t−h … t+h are pooled, called as
+            ``pooling(x, u_total, weights, h, group=group)``; None: `pool_over_time`.
         group: the processes sharing the samples (each passes its own trajectories and
             weights); the policy's ``fit`` gets it, and process 0's fitted policy is
             broadcast at the end so that every process holds the same bits.
@@ -384,7 +388,7 @@ def weighted_ml_update(
     if shared:
         check_fit_accepts_group(policy)
     if time_pooling > 0:
-        pooled = pool_over_time(x, u_total, weights, time_pooling, group=group)
+        pooled = (pooling or pool_over_time)(x, u_total, weights, time_pooling, group=group)
         fit_metrics = policy.fit(*pooled, task.noise_cov, **shared)
         if not pool_covariance:
             fit_metrics.update(

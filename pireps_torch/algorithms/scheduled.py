@@ -22,8 +22,8 @@ import torch
 from pireps_torch.algorithms.pireps import (
     PIREPS,
     PIREPSState,
-    own_step_covariance,
     pool_over_time,
+    weighted_ml_update,
 )
 from pireps_torch.distributed import LOCAL, SampleGroup, broadcast_module_state
 from pireps_torch.gaussian import weighted_scatter
@@ -31,7 +31,6 @@ from pireps_torch.policies.base import (
     HasExplorationCovariance,
     HasStepMeans,
     Policy,
-    check_fit_accepts_group,
     require_capability,
 )
 from pireps_torch.rollout import Trajectories
@@ -207,26 +206,25 @@ class ScheduledPIREPS(PIREPS):
         if not (self.centred_pooling and self.time_pooling > 0):
             return super().fit_policy(task, policy, trajectories, weights, group=group)
         start = time.perf_counter()
-        dtype = trajectories.states.dtype
-        x, u_total = trajectories.states[:-1], trajectories.controls
-        weights = weights.to(dtype)
-        shared = {} if group.size == 1 else {"group": group}
-        if shared:
-            check_fit_accepts_group(policy)
-        pooled = pool_over_time_centred(x, u_total, weights, self.time_pooling, group=group)
-        fitted = policy.fit(*pooled, task.noise_cov, **shared)
-        fit_metrics = {f"policy/{k}": v for k, v in fitted.items()}
+        fit_metrics = weighted_ml_update(
+            task,
+            policy,
+            trajectories,
+            weights,
+            time_pooling=self.time_pooling,
+            pool_covariance=self.pool_covariance or self.raw_pooled_covariance,
+            group=group,
+            pooling=pool_over_time_centred,
+        )
         if self.raw_pooled_covariance:
+            x, u_total = trajectories.states[:-1], trajectories.controls
             raw_x, raw_u, raw_w = pool_over_time(
-                x, u_total, weights, self.time_pooling, group=group
+                x, u_total, weights.to(x.dtype), self.time_pooling, group=group
             )
             residual = raw_u - policy.means(raw_x)
             scatter = group.sum(weighted_scatter(residual, raw_w))
             policy.fit_exploration(scatter, task.noise_cov)
-        elif not self.pool_covariance:
-            own = own_step_covariance(policy, x, u_total, weights, task.noise_cov, group=group)
-            fit_metrics.update({f"policy/{k}": v for k, v in own.items()})
-        broadcast_module_state(policy, group)
+            broadcast_module_state(policy, group)
         fit_metrics["time/fit"] = time.perf_counter() - start
         return fit_metrics
 

@@ -126,7 +126,9 @@ def solve_newton(
             current = _select(accept, trial, top, gram)
         else:
             current = top, gram
-        grad, hess, mean_phi, kl = newton_system(*current, theta, beta, nu, kl_bound, num)
+        grad, hess, mean_phi, kl = newton_system(
+            *current, theta, beta, nu, kl_bound, num, convex=True
+        )
         converged = converged | stopping_test(beta, beta_min, kl_bound, mean_phi, kl, tol)
         done = done | converged | (damping > 1e12)
         if not parallel and bool(done.all()):

@@ -124,7 +124,8 @@ def identities(
 
 
 def derivatives(p: Problem, u: torch.Tensor, beta: torch.Tensor, convex: bool = False):
-    """`newton_system` at (u, β) on the problem's samples (u = ν θ̃).
+    """`newton_system` at (u, β) on the problem's samples (u = ν θ̃); the exact Hessian
+    unless ``convex``.
 
     Returns:
         grad (B, k+1), hess (B, k+1, k+1), the feature residual E_w φ (B, k) and KL (B,).
@@ -132,7 +133,7 @@ def derivatives(p: Problem, u: torch.Tensor, beta: torch.Tensor, convex: bool = 
     nu = temperature(1.0 / p.scale, beta)
     z, _ = logits(p, u / nu[:, None], beta)
     top, gram = moments(p.augmented().transpose(-1, -2), z, p.group)
-    return newton_system(top, gram, u, beta, nu, p.kl_bound, p.count, convex)
+    return newton_system(top, gram, u, beta, nu, p.kl_bound, p.count, convex=convex)
 
 
 def newton_system(
@@ -143,7 +144,8 @@ def newton_system(
     nu: torch.Tensor,
     kl_bound: float,
     num: int,
-    convex: bool = True,
+    *,
+    convex: bool,
 ):
     """Gradient and Hessian of G in (u, β), u = ν θ̃ (z = (Ā − uᵀφ)/ν), from `moments`.
 
