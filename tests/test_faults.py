@@ -19,6 +19,7 @@ import pytest
 import torch
 from helpers import compose_config
 
+from pireps_torch.algorithms import ScheduledPIREPS
 from pireps_torch.checkpoint import CheckpointError, load_checkpoint, load_policy, write_atomically
 from pireps_torch.cli import ValidateConfig, make_trainer, validate
 from pireps_torch.training import TrainingFailed, resources
@@ -350,3 +351,21 @@ def test_a_data_parallel_run_counts_each_process_share_on_this_machine(monkeypat
         resources.check_memory(**kwargs, processes=4)
     with pytest.raises(ConfigError, match=r"algorithm.num_samples=1000000: one iteration"):
         resources.check_memory(**kwargs)
+
+
+def test_a_schedule_of_n_is_checked_at_its_largest_n(monkeypatch):
+    """A run whose N grows later (ScheduledPIREPS' num_samples_final) is refused at the start
+    when the final N would not fit, not when it gets there."""
+
+    class Task:
+        state_dim, action_dim, horizon = 4, 2, 70
+        noise_cov = torch.eye(2, dtype=torch.float64)
+
+    start = ScheduledPIREPS(num_samples=800)
+    growing = ScheduledPIREPS(num_samples=800, num_samples_final=10**6, schedule_to=100)
+    fits = resources.iteration_bytes(task=Task, policy=None, num_samples=1000)
+    monkeypatch.setattr(resources, "available_bytes", lambda device: (fits, "test"))
+    kwargs = {"task": Task, "policy": None, "eval_samples": 10, "device": torch.device("cpu")}
+    resources.check_memory(**kwargs, algorithm=start)
+    with pytest.raises(ConfigError, match=r"algorithm.num_samples_final=1000000: one iteration"):
+        resources.check_memory(**kwargs, algorithm=growing)

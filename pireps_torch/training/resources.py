@@ -110,6 +110,9 @@ def check_memory(
         ConfigError: naming the key whose batch needs the most, the estimate and what is free.
     """
     batches = {"algorithm.num_samples": int(algorithm.rollouts_at(1)), "eval_samples": eval_samples}
+    final = getattr(algorithm, "num_samples_final", None)  # a schedule of N ends there
+    if final is not None:
+        batches["algorithm.num_samples_final"] = int(final)
     nested = getattr(algorithm, "pireps", None)  # model-based: the virtual rollouts
     if nested is not None and hasattr(nested, "num_samples"):
         batches["algorithm.pireps.num_samples"] = int(nested.num_samples)
