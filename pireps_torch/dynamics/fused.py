@@ -236,7 +236,7 @@ def two_link_semi_implicit_rows(
     two joints' updates, the two components of the right-hand side and of the solve are
     one op each, sin q_1, sin q_2 and sin(q_1 + q_2) are one op, constants enter as the
     ``alpha``/``value`` of fused ops or as (k, 1) tensors (a Python-float factor becomes a
-    tensor of its own in every op), and no op allocates: 23 ops per substep instead of 30.
+    tensor of its own in every op), and no op allocates: 22 ops per substep instead of 30.
 
     Args:
         x: states [q, q̇], shape (B, 4).
@@ -249,26 +249,26 @@ def two_link_semi_implicit_rows(
     """
     batch = x.shape[0]
     # One allocation for the state rows and the work rows. State rows q_1, q_2, q_1 + q_2,
-    # q̇_1, q̇_2: the three angles whose sines are needed are adjacent.
-    buffer = torch.empty(18, batch, dtype=x.dtype, device=x.device)
-    z, torques, sines, rhs, work, speeds, off, det = buffer.split((5, 2, 3, 2, 2, 2, 1, 1))
-    z.index_copy_(0, k.state_rows, x.T)
+    # q̇_1, q̇_2 and a row of zeros: the three angles whose sines are needed are adjacent,
+    # and (q̇_2, 0) + q̇_1 gives both speeds (θ̇_2, θ̇_1) in one op.
+    buffer = torch.empty(19, batch, dtype=x.dtype, device=x.device)
+    z, torques, sines, rhs, work, speeds, off, det = buffer.split((6, 2, 3, 2, 2, 2, 1, 1))
+    z[5].zero_()
+    z[:5].index_copy_(0, k.state_rows, x.T)
     torques.copy_(tau.T)
-    q, v, angles = z[0:2], z[3:5], z[0:3]
-    q1, q2, q12, v1, v2 = z.unbind(0)
+    q, v, angles, v2_zero = z[0:2], z[3:5], z[0:3], z[4:6]
+    q1, q2, q12, v1 = z[:4].unbind(0)
     off, det = off[0], det[0]
     s1_s12, s2 = sines[0::2], sines[1]  # sin q_1 and sin(q_1 + q_2), (2, B); sin q_2, (B,)
     r1, r2 = rhs.unbind(0)
     dd1, dd2 = work.unbind(0)
-    speed2, speed1 = speeds.unbind(0)
     for _ in range(substeps):
         torch.add(q1, q2, out=q12)
         torch.sin(angles, out=sines)
         torch.cos(q2, out=off).mul_(k.a12)  # a_12 cos(θ_1 − θ_2)
         torch.addcmul(torques, k.neg_friction, v, out=rhs)  # w = τ − f q̇
         r1.sub_(r2)  # L⁻ᵀ w = (w_1 − w_2, w_2)
-        torch.add(v1, v2, out=speed2)  # θ̇_2; θ̇_1 = q̇_1
-        speed1.copy_(v1)
+        torch.add(v2_zero, v1, out=speeds)  # θ̇_2 = q̇_1 + q̇_2; θ̇_1 = q̇_1 (+ 0)
         speeds.square_()
         torch.mul(k.centrifugal, s2, out=work)  # ±a_12 sin(θ_2 − θ_1)
         rhs.addcmul_(work, speeds).addcmul_(k.gravity_moment, s1_s12)  # − h_abs

@@ -387,7 +387,7 @@ class NLinkPendulum(SelfDescribing):
                 fused = CompiledAdvance.call(x, tau, self._coefficients, **options)
             if fused is not None:
                 return fused
-        # The double link's default integrator runs on in-place rows (fused.py, 23 ops per
+        # The double link's default integrator runs on in-place rows (fused.py, 22 ops per
         # substep, bit-identical to the column form); those ops carry no autograd.
         rows = self._row_constants is not None and self.integrator == "semi_implicit_euler"
         if rows and not needs_grad:
