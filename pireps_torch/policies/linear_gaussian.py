@@ -58,6 +58,28 @@ class LinearGaussianPolicy(GaussianPolicy):
         self.register_buffer("offset", torch.zeros(horizon, action_dim, **self._kw))
         self.register_buffer("gain", torch.zeros(horizon, action_dim, state_dim, **self._kw))
 
+    @torch.no_grad()
+    def initialise(self, *, offset: torch.Tensor, gain: torch.Tensor) -> None:
+        """Set the mean law k_t + K_t x (e.g. from `pireps_torch.algorithms.ilqr`); Σ_t stays.
+
+        Shapes:
+            offset (T, m), gain (T, m, n); finite. A policy with ``feedback=False`` accepts
+            only K ≡ 0.
+        """
+        for name, value, shape in (
+            ("offset", offset, tuple(self.offset.shape)),
+            ("gain", gain, tuple(self.gain.shape)),
+        ):
+            if not isinstance(value, torch.Tensor) or tuple(value.shape) != shape:
+                got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value)
+                raise ValueError(f"{name} must be a tensor of shape {shape}, got {got}")
+            if not bool(torch.isfinite(value).all()):
+                raise ValueError(f"{name} must be finite")
+        if not self.feedback and bool(gain.ne(0).any()):
+            raise ValueError("gain must be zero for a policy with feedback=False")
+        self.offset.copy_(offset)
+        self.gain.copy_(gain)
+
     def mean(self, t: int, x: torch.Tensor) -> torch.Tensor:
         """k_t + K_t x, shape (..., m) for x of shape (..., n)."""
         t = self._check_step_input(t, x)
