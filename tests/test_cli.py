@@ -48,6 +48,7 @@ _NO_SWITCH = r"algorithm.open_loop needs a policy with a `feedback` switch"
 _ENTROPY = r"algorithm.entropy_loss_bound needs a policy with an exploration covariance"
 REFUSED_PAIRS = {
     ("pi2_open_loop", "linear_gaussian"): _OPEN_LOOP,
+    ("pi2_open_loop", "linear_gaussian_ilqr"): _OPEN_LOOP,
     ("pi2_open_loop", "mlp"): _NO_SWITCH,
     ("pi2_open_loop", "mixture"): _NO_SWITCH,
     ("pireps_beyond", "mixture"): _ENTROPY,

@@ -15,6 +15,7 @@ from pireps_torch.algorithms.ilqr import (
     ilqr_policy,
     linearise_dynamics,
     quadratise_reward,
+    step_rewards,
     uncompiled,
 )
 from pireps_torch.policies import LinearGaussianPolicy
@@ -207,3 +208,34 @@ def test_policy_initialise_checks_its_input():
     open_loop = LinearGaussianPolicy(horizon=3, state_dim=2, action_dim=1, feedback=False)
     with pytest.raises(ValueError, match="feedback=False"):
         open_loop.initialise(offset=torch.zeros(3, 1), gain=torch.ones(3, 1, 2))
+
+
+def test_step_rewards_with_a_lead_are_the_task_rewards_of_later_steps():
+    task = SwingUpTask(num_links=2, horizon=10, reward_steps=3)
+    states = torch.randn(2, 11, 4, dtype=torch.float64)
+    own = task.reward(states.transpose(0, 1)).T
+    assert torch.equal(step_rewards(task, states), own)
+    led = step_rewards(task, states, lead=2)
+    weight = torch.zeros(11, dtype=torch.float64)
+    weight[6:] = 1.0  # steps 8, 9, 10 rewarded → x_6 … x_10 score at steps ≥ 8
+    expected = -task.angle_weight * states[..., :2].square().sum(-1) * weight
+    assert torch.allclose(led, expected)
+
+
+def test_the_policy_config_builds_the_ilqr_initialised_policy():
+    from helpers import compose_config
+
+    from pireps_torch.cli import build
+
+    cfg = compose_config(
+        "task=linear_quadratic", "policy=linear_gaussian_ilqr", "policy.solver.iterations=1"
+    )
+    built = build(cfg)
+    gain, _ = built["task"].riccati()
+    assert type(built["policy"]) is LinearGaussianPolicy
+    assert torch.allclose(built["policy"].gain, gain, rtol=1e-9, atol=1e-9)
+    experiment = compose_config("+experiment=quad_link_ilqr", "seed=2")
+    assert experiment.task.num_links == 4 and experiment.task.compile
+    assert experiment.policy._target_ == "pireps_torch.algorithms.ilqr.ilqr_policy"
+    assert experiment.algorithm._target_ == "pireps_torch.algorithms.ScheduledPIREPS"
+    assert experiment.algorithm.num_samples_final == 2400

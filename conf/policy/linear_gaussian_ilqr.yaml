@@ -16,3 +16,4 @@ solver:
   line_search: 12         # step sizes 1, ½, … tried at once (the best is taken)
   initial_samples: 4096   # x̄_0: the mean of this many draws of the task's x_0
   seed: 0                 # of those draws
+  reward_lead: 0          # score x_t by the task's reward of step t + lead (0: the task's own cost)

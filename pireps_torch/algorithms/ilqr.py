@@ -117,11 +117,30 @@ def linearise_dynamics(
     return a, b
 
 
-def quadratise_reward(task: Task, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def step_rewards(task: Task, states: torch.Tensor, *, lead: int = 0) -> torch.Tensor:
+    """r_{min(t+lead, T)}(x_t) for t = 0 … T: the task's rewards, each step's taken ``lead``
+    steps later (lead 0: ``task.reward`` itself), states (B, T+1, n) → (B, T+1).
+
+    With a lead, each x_t is scored as a constant trajectory at step min(t + lead, T), which
+    the per-step rewards r_t(x_t) of the `Task` protocol allow.
+    """
+    if lead == 0:
+        return task.reward(states.transpose(0, 1)).transpose(0, 1)
+    batch, steps, n = states.shape
+    constant = states.reshape(1, batch * steps, n).expand(steps, -1, -1)
+    rewards = task.reward(constant).reshape(steps, batch, steps)  # [scored at k, b, t]
+    k = torch.clamp(torch.arange(steps, device=states.device) + lead, max=steps - 1)
+    return rewards[k, :, torch.arange(steps, device=states.device)].T
+
+
+def quadratise_reward(
+    task: Task, states: torch.Tensor, *, lead: int = 0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradient and Hessian of Σ_t r_t(x_t) per step, by autograd on ``task.reward``.
 
     The reward is a sum of per-step terms r_t(x_t) (the `Task` protocol), so its Hessian is
-    block diagonal; n backward passes give every block.
+    block diagonal; n backward passes give every block. With ``lead``, each step's reward
+    is the task's ``lead`` steps later (`step_rewards`).
 
     Shapes:
         states (T+1, n) → gradient (T+1, n), Hessian (T+1, n, n), in float64.
@@ -136,7 +155,7 @@ def quadratise_reward(task: Task, states: torch.Tensor) -> tuple[torch.Tensor, t
         )
     with torch.enable_grad():
         x = states.detach().clone().requires_grad_(True)
-        total = task.reward(x[:, None, :]).sum()
+        total = step_rewards(task, x[None], lead=lead).sum()
         if not total.requires_grad:
             raise NotDifferentiableError(
                 f"{type(task).__name__}.reward gives no autograd graph, so it cannot be "
@@ -191,6 +210,9 @@ class ILQR(SelfDescribing):
         line_search: step sizes α = 1, ½, ¼, … tried, this many at most.
         initial_samples: x̄_0 is the mean of this many draws of ``task.initial_state``.
         seed: of those draws.
+        reward_lead: score x_t by the task's reward of step min(t + lead, T) (`step_rewards`):
+            for a task rewarded at its last steps, reach that state ``lead`` steps earlier and
+            hold it (0: the task's own cost).
     """
 
     def __init__(
@@ -203,6 +225,7 @@ class ILQR(SelfDescribing):
         line_search: int = 12,
         initial_samples: int = 4096,
         seed: int = 0,
+        reward_lead: int = 0,
     ) -> None:
         check_positive_int("iterations", iterations)
         check_non_negative("tolerance", tolerance)
@@ -211,6 +234,8 @@ class ILQR(SelfDescribing):
         check_positive_int("line_search", line_search)
         check_positive_int("initial_samples", initial_samples)
         check_int_at_least("seed", seed, 0)
+        check_int_at_least("reward_lead", reward_lead, 0)
+        self.reward_lead = reward_lead
         self.iterations, self.tolerance = iterations, float(tolerance)
         self.regularisation, self.max_regularisation = (
             float(regularisation),
@@ -261,10 +286,16 @@ class ILQR(SelfDescribing):
 
     @staticmethod
     def cost(
-        task: Task, states: torch.Tensor, controls: torch.Tensor, r: torch.Tensor
+        task: Task,
+        states: torch.Tensor,
+        controls: torch.Tensor,
+        r: torch.Tensor,
+        *,
+        lead: int = 0,
     ) -> torch.Tensor:
-        """C = −Σ r_t(x_t) + Σ ½ u_tᵀ R u_t, states (B, T+1, n), controls (B, T, m) → (B,)."""
-        reward = task.reward(states.transpose(0, 1)).sum(0).to(torch.float64)
+        """C = −Σ r_t(x_t) + Σ ½ u_tᵀ R u_t (rewards `step_rewards` with ``lead``), states
+        (B, T+1, n), controls (B, T, m) → (B,)."""
+        reward = step_rewards(task, states, lead=lead).sum(1).to(torch.float64)
         control = 0.5 * torch.einsum("bti,ij,btj->b", controls, r, controls)
         return control - reward
 
@@ -382,7 +413,7 @@ class ILQR(SelfDescribing):
         with torch.no_grad():
             states, controls = self.simulate(task, x0, controls)
             states, controls = states[0], controls[0]
-            cost = float(self.cost(task, states[None], controls[None], r)[0])
+            cost = float(self.cost(task, states[None], controls[None], r, lead=self.reward_lead)[0])
         if not math.isfinite(cost):
             raise ValueError(f"the initial controls give a non-finite cost {cost}")
         costs, mu, converged, passes = [cost], 0.0, False, 0
@@ -390,7 +421,7 @@ class ILQR(SelfDescribing):
         for _ in range(self.iterations):
             passes += 1
             a, b = linearise_dynamics(task.dynamics, states[:-1], controls.to(kw["dtype"]))
-            grad, hess = quadratise_reward(task, states)
+            grad, hess = quadratise_reward(task, states, lead=self.reward_lead)
             accepted = False
             while mu <= self.max_regularisation:
                 step = self.backward_pass(
@@ -412,7 +443,7 @@ class ILQR(SelfDescribing):
                     trial_states, trial_controls = self.simulate(
                         task, x0, controls, nominal=nominal, alphas=alphas, limit=limit
                     )
-                    trial = self.cost(task, trial_states, trial_controls, r)
+                    trial = self.cost(task, trial_states, trial_controls, r, lead=self.reward_lead)
                 trial = torch.where(torch.isfinite(trial), trial, math.inf)
                 best = int(trial.argmin())
                 if float(trial[best]) < cost:
@@ -432,7 +463,7 @@ class ILQR(SelfDescribing):
                 break
         # the feedback law at the final trajectory
         a, b = linearise_dynamics(task.dynamics, states[:-1], controls.to(kw["dtype"]))
-        grad, hess = quadratise_reward(task, states)
+        grad, hess = quadratise_reward(task, states, lead=self.reward_lead)
         # unregularised where Q_uu is positive definite (the exact LQR gains of the expansion)
         mu_final, step = 0.0, None
         while step is None and mu_final <= self.max_regularisation:
