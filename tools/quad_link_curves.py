@@ -41,7 +41,7 @@ def main() -> None:
     FigureCanvasAgg(fig)
     ax_err, ax_succ = fig.subplots(1, 2)
     for spec in args.run:
-        label, _, path = spec.partition("=")
+        label, _, path = spec.rpartition("=")  # a label may hold "="
         its, err, succ = curve(Path(path))
         style = "--" if "paper" in label.lower() and "ilqr" not in label.lower() else "-"
         ax_err.plot(its, err, style, label=label)
