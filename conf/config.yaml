@@ -1,6 +1,6 @@
 # pireps-train: the default job is step-based PI-REPS with time pooling on the double-link
-# swing-up (algorithm/pireps, docs/defaults.md: N = 800, ε = 0.9, σ_w = √0.5, 200 iterations,
-# an evaluation every 50). The paper's setting: algorithm=pireps_paper iterations=100 eval_every=10.
+# swing-up (algorithm/pireps, docs/defaults.md: ε = 0.9, σ_w = √0.5, 150 iterations, N = 800
+# then 1600 for the last 50, an evaluation every 50). The paper's setting: algorithm=pireps_paper iterations=100 eval_every=10.
 defaults:
   - task: double_link
   - algorithm: pireps
@@ -8,7 +8,7 @@ defaults:
   - _self_
 
 seed: 0                 # training stream; evaluation uses seed + 1000003
-iterations: 200         # policy updates
+iterations: 150         # policy updates
 eval_every: 50          # evaluate the mean policy every k iterations (and at 0 and the end)
 eval_samples: 1000      # fresh noisy rollouts per evaluation
 checkpoint_every: 10    # write checkpoint.pt every k iterations (and at the end)

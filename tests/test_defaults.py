@@ -300,7 +300,7 @@ def test_a_pooling_switch_runs_the_final_pooling_from_its_iteration_on():
 
 def test_the_default_job_pools_then_runs_the_papers_fit_for_its_last_50_iterations():
     """`pireps-train` with no arguments: the paper's PI-REPS plus time pooling h = 2 at
-    N = 800 up to iteration 150 of 200, the paper's own-step fit (h = 0) at N = 1600 from 151
+    N = 800 up to iteration 100 of 150, the paper's own-step fit (h = 0) at N = 1600 from 101
     on (docs/defaults.md); every other option off."""
     cfg = compose_config()
     own = {k: v for k, v in _algorithm().items() if k not in PAPER or PAPER[k] != v}
@@ -309,22 +309,22 @@ def test_the_default_job_pools_then_runs_the_papers_fit_for_its_last_50_iteratio
         "time_pooling": 2,
         "num_samples_final": 1600,
         "kl_bound_final": None,
-        "schedule_from": 150,
-        "schedule_to": 151,
+        "schedule_from": 100,
+        "schedule_to": 101,
         "centred_pooling": False,
         "raw_pooled_covariance": False,
         "time_pooling_final": 0,
         "centred_pooling_final": None,
-        "pooling_switch": 151,
+        "pooling_switch": 101,
     }
-    assert (cfg.iterations, cfg.eval_every, cfg.eval_samples) == (200, 50, 1000)
+    assert (cfg.iterations, cfg.eval_every, cfg.eval_samples) == (150, 50, 1000)
     assert cfg.iterations - _algorithm()["pooling_switch"] + 1 == 50
     algorithm = instantiate(_algorithm())
-    assert [algorithm.pooling_at(i) for i in (1, 150, 151, 200)] == [
+    assert [algorithm.pooling_at(i) for i in (1, 100, 101, 150)] == [
         (2, False), (2, False), (0, False), (0, False)
     ]  # fmt: skip
-    assert [algorithm.rollouts_at(i) for i in (1, 150, 151, 200)] == [800, 800, 1600, 1600]
-    assert [algorithm.kl_bound_at(i) for i in (1, 200)] == [0.9, 0.9]
+    assert [algorithm.rollouts_at(i) for i in (1, 100, 101, 150)] == [800, 800, 1600, 1600]
+    assert [algorithm.kl_bound_at(i) for i in (1, 150)] == [0.9, 0.9]
 
 
 class _Mirror:
