@@ -299,6 +299,22 @@ class ILQR(SelfDescribing):
         control = 0.5 * torch.einsum("bti,ij,btj->b", controls, r, controls)
         return control - reward
 
+    def expansion(
+        self, task: Task, states: torch.Tensor, controls: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """The cost's expansion along a trajectory, as `backward_pass` takes it: the state
+        cost's gradient ``lx`` and Hessian ``lxx`` (of −r_t, `quadratise_reward`) and the
+        dynamics' Jacobians ``a``, ``b`` (`linearise_dynamics`).
+
+        Shapes:
+            states (T+1, n), controls (T, m) float64 → lx (T+1, n), lxx (T+1, n, n),
+            a (T, n, n), b (T, n, m).
+        """
+        dtype = task.noise_cov.dtype
+        a, b = linearise_dynamics(task.dynamics, states[:-1], controls.to(dtype))
+        grad, hess = quadratise_reward(task, states, lead=self.reward_lead)
+        return {"lx": -grad, "lxx": -hess, "a": a, "b": b}
+
     def backward_pass(
         self,
         *,
@@ -420,19 +436,11 @@ class ILQR(SelfDescribing):
         gains = torch.zeros(horizon, m, n, dtype=torch.float64, device=kw["device"])
         for _ in range(self.iterations):
             passes += 1
-            a, b = linearise_dynamics(task.dynamics, states[:-1], controls.to(kw["dtype"]))
-            grad, hess = quadratise_reward(task, states, lead=self.reward_lead)
+            expansion = self.expansion(task, states, controls)
             accepted = False
             while mu <= self.max_regularisation:
                 step = self.backward_pass(
-                    lx=-grad,
-                    lxx=-hess,
-                    a=a,
-                    b=b,
-                    r=r,
-                    controls=controls,
-                    mu=mu * scale,
-                    limit=limit,
+                    **expansion, r=r, controls=controls, mu=mu * scale, limit=limit
                 )
                 if step is None:
                     mu = max(10.0 * mu, self.regularisation)
@@ -462,20 +470,12 @@ class ILQR(SelfDescribing):
                 converged = True
                 break
         # the feedback law at the final trajectory
-        a, b = linearise_dynamics(task.dynamics, states[:-1], controls.to(kw["dtype"]))
-        grad, hess = quadratise_reward(task, states, lead=self.reward_lead)
+        expansion = self.expansion(task, states, controls)
         # unregularised where Q_uu is positive definite (the exact LQR gains of the expansion)
         mu_final, step = 0.0, None
         while step is None and mu_final <= self.max_regularisation:
             step = self.backward_pass(
-                lx=-grad,
-                lxx=-hess,
-                a=a,
-                b=b,
-                r=r,
-                controls=controls,
-                mu=mu_final * scale,
-                limit=limit,
+                **expansion, r=r, controls=controls, mu=mu_final * scale, limit=limit
             )
             mu_final = max(10.0 * mu_final, self.regularisation)
         if step is not None:
