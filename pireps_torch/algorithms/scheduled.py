@@ -178,18 +178,17 @@ class ScheduledPIREPS(PIREPS):
         ``dual/num_samples`` and, with a pooling switch, ``policy/time_pooling`` and
         ``policy/centred_pooling``. ``group``: as `PIREPS.update`'s."""
         iteration = state.updates + 1
+        kl_bound, (h, centred) = self.kl_bound_at(iteration), self.pooling_at(iteration)
         initial = self.kl_bound, self.time_pooling, self.centred_pooling
-        self.kl_bound = self.kl_bound_at(iteration)
-        self.time_pooling, self.centred_pooling = self.pooling_at(iteration)
+        self.kl_bound, self.time_pooling, self.centred_pooling = kl_bound, h, centred
         try:
             new_state, metrics = super().update(task, policy, trajectories, state, group=group)
         finally:
             self.kl_bound, self.time_pooling, self.centred_pooling = initial
         if self.time_pooling_final is not None or self.centred_pooling_final is not None:
-            h, centred = self.pooling_at(iteration)
             metrics["policy/time_pooling"] = float(h)
             metrics["policy/centred_pooling"] = float(centred)
-        metrics["dual/kl_bound"] = self.kl_bound_at(iteration)
+        metrics["dual/kl_bound"] = kl_bound
         metrics["dual/num_samples"] = float(trajectories.num_samples)
         return replace(new_state, updates=iteration), metrics
 
