@@ -1,8 +1,11 @@
-"""What several test modules share: composing the project's Hydra config (conf/)."""
+"""What several test modules share: composing the project's Hydra config (conf/), and a
+linear-quadratic task with coupled states and controls."""
 
 from __future__ import annotations
 
 from hydra import compose, initialize_config_module
+
+from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask
 
 # Model-based PI-REPS on a short linear-quadratic task: few real rollouts, 200 virtual ones.
 MODEL_BASED_LQ = (
@@ -45,3 +48,26 @@ def interrupt_then_resume(cfg, run_dir, *, after: int) -> tuple[dict, dict]:
         make_trainer(cfg, run_dir).run(callback=interrupt)
     interrupted = json.loads((run_dir / "metrics.json").read_text())
     return interrupted, make_trainer(cfg, run_dir).run()
+
+
+COUPLED_DT = 0.1
+
+
+def coupled_oscillators(**overrides) -> LinearQuadraticTask:
+    """Two damped masses on coupled springs (positions, velocities), each control acting on
+    both masses, a state cost with cross terms: no block of A, B or Q is diagonal (4 states,
+    2 controls, 20 steps of dt = 0.1). ``overrides``: more `LinearQuadraticTask` arguments."""
+    dt = COUPLED_DT
+    A = [
+        [1.0, 0.0, dt, 0.0],
+        [0.0, 1.0, 0.0, dt],
+        [-0.5 * dt, 0.3 * dt, 1.0 - 0.1 * dt, 0.0],
+        [0.3 * dt, -0.8 * dt, 0.0, 1.0 - 0.05 * dt],
+    ]
+    h = dt * dt
+    B = [[0.5 * h, 0.1 * h], [-0.05 * h, 0.4 * h], [dt, 0.2 * dt], [-0.1 * dt, 0.8 * dt]]
+    Q = [[20.0, 2.0, 0.0, 0.0], [2.0, 10.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.5], [0.0, 0.0, 0.5, 1.0]]
+    return LinearQuadraticTask(
+        A=A, B=B, state_cost=Q, horizon=20, dt=dt, noise_std=0.5,
+        initial_mean=[1.0, -0.5, 0.0, 0.3], initial_std=0.2, **overrides,
+    )  # fmt: skip

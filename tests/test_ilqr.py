@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from helpers import COUPLED_DT, coupled_oscillators
 
 from pireps_torch.algorithms.ilqr import (
     ILQR,
@@ -20,30 +21,10 @@ from pireps_torch.algorithms.ilqr import (
 )
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.tasks import SwingUpTask
-from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask
-
-DT = 0.1
-
-
-def _coupled_oscillators(**kw) -> LinearQuadraticTask:
-    """4 states, 2 controls, no diagonal block (as tests/test_riccati.py)."""
-    A = [
-        [1.0, 0.0, DT, 0.0],
-        [0.0, 1.0, 0.0, DT],
-        [-0.5 * DT, 0.3 * DT, 1.0 - 0.1 * DT, 0.0],
-        [0.3 * DT, -0.8 * DT, 0.0, 1.0 - 0.05 * DT],
-    ]
-    h = DT * DT
-    B = [[0.5 * h, 0.1 * h], [-0.05 * h, 0.4 * h], [DT, 0.2 * DT], [-0.1 * DT, 0.8 * DT]]
-    Q = [[20.0, 2.0, 0.0, 0.0], [2.0, 10.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.5], [0.0, 0.0, 0.5, 1.0]]
-    return LinearQuadraticTask(
-        A=A, B=B, state_cost=Q, horizon=20, dt=DT, noise_std=0.5,
-        initial_mean=[1.0, -0.5, 0.0, 0.3], initial_std=0.2, **kw,
-    )  # fmt: skip
 
 
 def test_one_iteration_on_a_linear_quadratic_task_is_the_riccati_solution():
-    task = _coupled_oscillators()
+    task = coupled_oscillators()
     gain, _ = task.riccati()
     solution = ILQR(iterations=1).solve(task)
     assert torch.allclose(solution.gain, gain, rtol=1e-9, atol=1e-9)
@@ -56,7 +37,7 @@ def test_one_iteration_on_a_linear_quadratic_task_is_the_riccati_solution():
 
 
 def test_the_nominal_cost_is_the_lqr_value_of_the_mean_initial_state():
-    task = _coupled_oscillators()
+    task = coupled_oscillators()
     solution = ILQR(iterations=1).solve(task)
     x0 = solution.states[0]
     # V_0(x_0) = ½ x_0ᵀ P_0 x_0 with P from the Riccati recursion (state cost at t = 1 … T)
@@ -72,7 +53,7 @@ def test_the_nominal_cost_is_the_lqr_value_of_the_mean_initial_state():
 
 
 def test_control_cost_is_temperature_over_noise_covariance():
-    task = _coupled_oscillators(temperature=2.5)
+    task = coupled_oscillators(temperature=2.5)
     expected = 2.5 * torch.linalg.inv(task.noise_cov)
     assert torch.allclose(control_cost_matrix(task), expected)
 
@@ -131,7 +112,7 @@ def test_box_constraints_keep_the_controls_inside_the_limit():
 
 
 def test_ilqr_policy_initialises_a_linear_gaussian_policy_with_the_law():
-    task = _coupled_oscillators()
+    task = coupled_oscillators()
     solver = ILQR(iterations=1)
     policy = ilqr_policy(
         task=task, solver=solver, horizon=20, state_dim=4, action_dim=2, init_std=0.3
@@ -163,7 +144,7 @@ def test_uncompiled_copy_of_a_compiled_task():
 class _NumpyDynamics:
     """A step computed outside torch's autograd (as a MuJoCo simulation is)."""
 
-    state_dim, action_dim, dt, torque_limit = 4, 2, DT, None
+    state_dim, action_dim, dt, torque_limit = 4, 2, COUPLED_DT, None
 
     def __init__(self, inner):
         self.inner = inner
@@ -174,14 +155,14 @@ class _NumpyDynamics:
 
 
 def test_a_task_without_differentiable_dynamics_gets_a_clear_error():
-    task = _coupled_oscillators()
+    task = coupled_oscillators()
     task.dynamics = _NumpyDynamics(task.dynamics)
     with pytest.raises(NotDifferentiableError, match="cannot be linearised"):
         ILQR(iterations=1).solve(task)
 
 
 def test_bad_shapes_are_refused():
-    task = _coupled_oscillators()
+    task = coupled_oscillators()
     x, u = torch.zeros(3, 4, dtype=torch.float64), torch.zeros(3, 2, dtype=torch.float64)
     with pytest.raises(ValueError, match=r"states must have shape \(T, n=4\)"):
         linearise_dynamics(task.dynamics, x[:, :3], u)

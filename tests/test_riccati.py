@@ -4,35 +4,15 @@
 from __future__ import annotations
 
 import torch
+from helpers import coupled_oscillators
 
 from pireps_torch.algorithms import PIREPS
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
-from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask
-
-DT = 0.1
-
-
-def _coupled_oscillators() -> LinearQuadraticTask:
-    """Two damped masses on coupled springs (positions, velocities), each control acting on
-    both masses, a state cost with cross terms: no block of A, B or Q is diagonal."""
-    A = [
-        [1.0, 0.0, DT, 0.0],
-        [0.0, 1.0, 0.0, DT],
-        [-0.5 * DT, 0.3 * DT, 1.0 - 0.1 * DT, 0.0],
-        [0.3 * DT, -0.8 * DT, 0.0, 1.0 - 0.05 * DT],
-    ]
-    h = DT * DT
-    B = [[0.5 * h, 0.1 * h], [-0.05 * h, 0.4 * h], [DT, 0.2 * DT], [-0.1 * DT, 0.8 * DT]]
-    Q = [[20.0, 2.0, 0.0, 0.0], [2.0, 10.0, 0.0, 0.0], [0.0, 0.0, 2.0, 0.5], [0.0, 0.0, 0.5, 1.0]]
-    return LinearQuadraticTask(
-        A=A, B=B, state_cost=Q, horizon=20, dt=DT, noise_std=0.5,
-        initial_mean=[1.0, -0.5, 0.0, 0.3], initial_std=0.2,
-    )  # fmt: skip
 
 
 def test_step_based_pireps_converges_to_the_riccati_gains_with_4_states_and_2_controls():
-    task = _coupled_oscillators()
+    task = coupled_oscillators()
     optimal_gain, optimal_cov = task.riccati()
     assert optimal_gain.shape == (20, 2, 4)
     # p*'s total-control covariance is below Σ_ε (in the matrix sense, §6)
