@@ -96,6 +96,26 @@ def test_ties_and_constant_features():
     _assert_identities(sol)
 
 
+def test_nearly_collinear_features_are_matched_not_dropped():
+    # Two features whose correlation matrix has a relative eigenvalue of about 1e-11 (std
+    # 3e-6 of a standardised feature in their difference), and values that depend on that
+    # difference: the direction is real, so the weights must match it to the check's 1e-6
+    # (a whitening that dropped it left errors near 1e-5 and took the fallback).
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(4, 2000, 2, generator=g, dtype=torch.float64)
+    delta = 4.5e-6
+    features = torch.stack([x[..., 0], x[..., 0] + delta * x[..., 1], x[..., 1] ** 2], dim=-1)
+    values = -1e3 * (x[..., 1] + 0.3 * x[..., 0] ** 2)
+    centred = features - features.mean(1, keepdim=True)
+    cov = centred.transpose(1, 2) @ centred / centred.shape[1]
+    std = cov.diagonal(dim1=1, dim2=2).sqrt()
+    evals = torch.linalg.eigvalsh(cov / (std[:, :, None] * std[:, None, :]))
+    assert ((evals[:, 0] / evals[:, -1]) < 1e-10).all()
+    assert ((evals[:, 0] / evals[:, -1]) > 1e-12).all()
+    sol = solve_dual(values, features, kl_bound=EPS)
+    _assert_identities(sol)
+
+
 def test_fewer_samples_than_features():
     values, x = _problems(batch=3, n=8)
     features = state_features(x)  # 14 features, 8 samples

@@ -441,7 +441,14 @@ def whiten(
     unit = torch.where(feature_std > 0, feature_std, torch.ones_like(feature_std))
     corr = cov / (unit[:, :, None] * unit[:, None, :])
     evals, evecs = torch.linalg.eigh(corr)
-    keep = evals > 1e-10 * evals.amax(dim=-1, keepdim=True).clamp_min(1e-300)
+    # A direction is without variance when its eigenvalue is within eigh's round-off of
+    # zero: d·eps·λ_max, the rank tolerance of numpy.linalg.matrix_rank. A larger cut would
+    # leave real directions unconstrained: at relative variance 1e-10 (std 1e-5 of a
+    # standardised feature, e.g. the balance steps of the quad link, where quadratic
+    # features of states with spreads from 0.05 to 10 are nearly collinear) the weights
+    # move it by more than the identity check's 1e-6 and the problem takes the fallback.
+    rank_tolerance = centred.shape[-1] * torch.finfo(evals.dtype).eps
+    keep = evals > rank_tolerance * evals.amax(dim=-1, keepdim=True).clamp_min(1e-300)
     inv_sqrt = torch.where(keep, evals.clamp_min(1e-300).rsqrt(), torch.zeros_like(evals))
     transform = evecs * inv_sqrt[:, None, :] / unit[:, :, None]
     if group.size > 1:
