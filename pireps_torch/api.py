@@ -41,6 +41,7 @@ def train(
     threads: int | str = AUTO,
     group: SampleGroup = LOCAL,
     shards: int | None = None,
+    average_from: int | None = None,
 ) -> dict[str, Any]:
     """Train ``policy`` (in place) on ``task`` with ``algorithm``; the run goes to ``output_dir``.
 
@@ -70,6 +71,9 @@ def train(
             same arguments and process 0 alone writes (docs/parallel.md).
         shards: the number of shards the samples are drawn in (None: the group's size for a
             fresh run, the checkpoint's on resume); see `Trainer`.
+        average_from: from this iteration on, also keep the running mean of the policy
+            after each update, evaluate it and return it from `load_policy` (None: off;
+            `pireps_torch.training.averaging`).
 
     Returns:
         The run's summary, as in metrics.json: ``status``, ``final`` (the last evaluation's
@@ -89,6 +93,7 @@ def train(
         "eval_every": eval_every,
         "eval_samples": eval_samples,
         "checkpoint_every": checkpoint_every,
+        **({} if average_from is None else {"average_from": average_from}),
         **_descriptions(task=task, policy=policy, algorithm=algorithm),
     }
     apply_threads(threads, num_samples=algorithm_samples(algorithm))
@@ -107,6 +112,7 @@ def train(
         resume_from=resume_from,
         group=group,
         shards=shards,
+        average_from=average_from,
     )
     return trainer.run()
 

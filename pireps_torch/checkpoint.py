@@ -38,6 +38,9 @@ from pireps_torch.describe import class_path as _class_path_of_type
 from pireps_torch.describe import describe
 
 FORMAT = "pireps_torch.checkpoint/1"
+# A run with average_from stores the running mean of its iterates under this key
+# (pireps_torch.training.averaging): {"count": int, "state": the mean's state_dict}.
+AVERAGE_KEY = "policy_average"
 REQUIRED_KEYS = ("format", "iteration", "policy_class", "policy_kwargs", "policy_state")
 
 
@@ -399,6 +402,7 @@ def load_policy(
     *,
     map_location: str | torch.device = "cpu",
     allowed: Iterable[type] = (),
+    iterate: bool = False,
 ) -> torch.nn.Module:
     """Rebuild the trained policy of a checkpoint (a file, or a run directory holding one).
 
@@ -408,6 +412,9 @@ def load_policy(
         allowed: policy classes of your own that the checkpoint may name (besides the
             built-in ones and those registered with `register_policy`). The class is looked
             up among these; nothing named by the file is imported.
+        iterate: for a run with ``average_from``, the last iterate (the policy the last
+            rollouts were drawn from) instead of the running mean of the iterates, which
+            is the run's result (`pireps_torch.training.averaging`). Ignored otherwise.
 
     Raises:
         CheckpointError: the file is unsafe or malformed, its class is not allowed (the
@@ -432,6 +439,13 @@ def load_policy(
             f"pireps_torch.register_policy({short})"
         )
     state = payload["policy_state"]
+    average = payload.get(AVERAGE_KEY)
+    if average is not None and not iterate:
+        if not isinstance(average, dict) or not isinstance(average.get("state"), dict):
+            raise CheckpointError(
+                f"checkpoint {path}: {AVERAGE_KEY} must be a dict with a 'state' of named tensors"
+            )
+        state = average["state"]
     kwargs = dict(payload["policy_kwargs"])
     # dtype and device from the first floating tensor (an integer counter must not decide them)
     first = next(

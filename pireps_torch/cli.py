@@ -90,6 +90,11 @@ def _check_shards(value: Any) -> None:
         raise ConfigError(f"shards must be null or an integer >= 1, got {value!r}")
 
 
+def _check_average_from(value: Any) -> None:
+    if value is not None:
+        check_positive_int("average_from", value)
+
+
 TOP_LEVEL_CHECKS = {
     "iterations": lambda v: check_positive_int("iterations", v),
     "eval_every": lambda v: check_positive_int("eval_every", v),
@@ -100,6 +105,7 @@ TOP_LEVEL_CHECKS = {
     "resume": _check_resume,
     "threads": check_threads,
     "shards": _check_shards,
+    "average_from": _check_average_from,
 }
 
 
@@ -259,6 +265,7 @@ def make_trainer(
         eval_samples=cfg.eval_samples,
         checkpoint_every=cfg.checkpoint_every,
         seed=cfg.seed,
+        average_from=cfg.get("average_from"),
         config=config,
         resume_from=resume_point(cfg, output_dir),
         **parallel,

@@ -82,6 +82,8 @@ def as_callback(callback: Callback | IterationFunction) -> Callback:
 class EvaluationCallback(Callback):
     """Every ``every`` iterations, at 0 and at the last: the mean policy on fresh noisy
     rollouts (docs/algorithm.md §5), added to the row as ``eval/…`` with ``time/eval``.
+    The policy evaluated is ``trainer.result_policy`` (the running mean of the iterates
+    once a run with ``average_from`` has started it).
 
     Draws from the run's evaluation streams (``trainer.state.eval_gens``, one per shard),
     which the checkpoint holds, so a resumed run evaluates on the same rollouts as the
@@ -103,7 +105,7 @@ class EvaluationCallback(Callback):
         try:
             figures = evaluate(
                 trainer.task,
-                trainer.policy,
+                trainer.result_policy,
                 self.num_samples,
                 generator=trainer.state.eval_gens,
                 group=trainer.group,
@@ -178,7 +180,7 @@ class SwingUpPictureCallback(Callback):
             return
         device = trainer.task.noise_cov.device
         generator = torch.Generator(device=device).manual_seed(trainer.seed + RENDER_SEED_OFFSET)
-        image = swing_up_image(trainer.task, trainer.policy, generator=generator)
+        image = swing_up_image(trainer.task, trainer.result_policy, generator=generator)
         trainer.logger.log_image("eval/swing_up", image, trainer.iterations)
 
 

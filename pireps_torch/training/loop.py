@@ -49,6 +49,7 @@ from pireps_torch.logger import RunLogger
 from pireps_torch.policies.base import Policy, check_fit_accepts_group
 from pireps_torch.tasks.base import Task
 from pireps_torch.training import persistence
+from pireps_torch.training.averaging import PolicyAverage
 from pireps_torch.training.callbacks import (
     Callback,
     IterationFunction,
@@ -121,6 +122,10 @@ class Trainer:
             depend on S alone, so a run of one process with ``shards=2`` draws those of a
             run of two processes, and a checkpoint continues on any P that divides its S.
             S = 1 is the plain run's single stream.
+        average_from: from this iteration on, also keep the running mean of the policy
+            after each update (`PolicyAverage`): it is what is evaluated, drawn and stored
+            as the run's result (``result_policy``); the rollouts still come from the
+            current iterate. None: off.
     """
 
     def __init__(
@@ -140,8 +145,16 @@ class Trainer:
         resume_from: str | os.PathLike | None = None,
         group: SampleGroup = LOCAL,
         shards: int | None = None,
+        average_from: int | None = None,
     ) -> None:
         check_positive_int("iterations", iterations)
+        if average_from is not None:
+            check_positive_int("average_from", average_from)
+            if average_from > iterations:
+                raise ConfigError(
+                    f"average_from={average_from} is past iterations={iterations}: the run "
+                    "would never average (null turns averaging off)"
+                )
         check_positive_int("eval_every", eval_every)
         check_int_at_least("eval_samples", eval_samples, 1)
         check_positive_int("checkpoint_every", checkpoint_every)
@@ -152,6 +165,7 @@ class Trainer:
         self.output_dir = Path(output_dir)
         self.iterations, self.checkpoint_every, self.seed = iterations, checkpoint_every, seed
         self.eval_samples = eval_samples
+        self.average = None if average_from is None else PolicyAverage(policy, start=average_from)
         self.callbacks = [
             *default_callbacks(
                 eval_every=eval_every, eval_samples=eval_samples, checkpoint_every=checkpoint_every
@@ -165,6 +179,13 @@ class Trainer:
         self.logger: RunLogger | None = None
         self.summary: dict[str, Any] = {}
         self._session_start = time.perf_counter()
+
+    @property
+    def result_policy(self) -> Policy:
+        """What the run has learned so far: the running mean of the iterates from
+        ``average_from`` on once it holds one (`PolicyAverage`), else the current policy.
+        Evaluations, the picture and `load_policy` use it; the rollouts use ``policy``."""
+        return self.policy if self.average is None else self.average.current(self.policy)
 
     @property
     def checkpoint_path(self) -> Path:
@@ -211,6 +232,7 @@ class Trainer:
                 iterations=self.iterations,
                 shards=self.shards,
                 group=self.group,
+                average=self.average,
             )
         self._check_shard_sizes(state.shards, state.iteration)
         return state
@@ -400,6 +422,8 @@ class Trainer:
         except FAULTS as err:
             raise self.failure(iteration, stage, err) from err
         state.iteration, state.algorithm_state = iteration, algorithm_state
+        if self.average is not None:
+            self.average.update(self.policy, iteration)
         if group.size == 1:
             train_return = float(traj.returns().mean())
             train_objective = float(traj.pi_objective(self.task.temperature).mean())
@@ -417,6 +441,8 @@ class Trainer:
             **update_metrics,
             "time/rollout": t1 - t0,
         }
+        if self.average is not None:
+            metrics["train/averaged_iterates"] = float(self.average.count)
         self._hook(callbacks, "on_update_end", iteration, metrics)
         metrics["time/iteration"] = time.perf_counter() - t0
         self._log(iteration, metrics)
@@ -496,6 +522,7 @@ class Trainer:
                 task=self.task,
                 algorithm=self.algorithm,
                 group=self.group,
+                average=self.average,
             )
             if self.is_writer:
                 self.write_summary()

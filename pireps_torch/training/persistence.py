@@ -45,6 +45,8 @@ from pireps_torch.distributed import (
 from pireps_torch.logger import flatten_config
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
+from pireps_torch.training.averaging import CHECKPOINT_KEY as AVERAGE_KEY
+from pireps_torch.training.averaging import PolicyAverage
 from pireps_torch.validation import ConfigError
 
 log = logging.getLogger(__name__)
@@ -165,6 +167,7 @@ def restored_state(
     iterations: int,
     shards: int | None = None,
     group: SampleGroup = LOCAL,
+    average: PolicyAverage | None = None,
 ) -> RunState:
     """Put the policy, generators and algorithm state back as they were at checkpoint ``path``.
 
@@ -174,6 +177,8 @@ def restored_state(
 
     Args:
         shards: None takes the checkpoint's S; a number must equal it.
+        average: the run's running mean of the policy (``average_from``), restored from
+            the checkpoint's; None for a run that does not average.
 
     Raises:
         ConfigError: the checkpoint is unreadable or unsafe, holds another policy class,
@@ -193,6 +198,7 @@ def restored_state(
             iterations=iterations,
             shards=shards,
             group=group,
+            average=average,
         )
     except CheckpointError as err:
         raise ConfigError(f"resume: {err}") from err
@@ -210,6 +216,7 @@ def _restore(
     iterations: int,
     shards: int | None,
     group: SampleGroup,
+    average: PolicyAverage | None = None,
 ) -> RunState:
     """`restored_state` after the file is read: every field checked before any is used."""
     where = f"checkpoint {path}"
@@ -298,6 +305,13 @@ def _restore(
         policy.load_state_dict(payload["policy_state"])
     except (RuntimeError, KeyError, ValueError) as err:
         raise CheckpointError(f"{where}: the policy state does not fit this policy: {err}") from err
+    if average is not None:
+        average.restore(payload.get(AVERAGE_KEY), path=path, iteration=iteration)
+    elif AVERAGE_KEY in payload:
+        raise CheckpointError(
+            f"{where} holds a running mean of the policy (average_from was set); continue it "
+            "with the same average_from"
+        )
     own = output_dir / CHECKPOINT_NAME
     in_place = path.resolve() == own.resolve()
     if not in_place and own.exists():
@@ -392,6 +406,7 @@ def save_run(
     task: Task | None = None,
     algorithm: Algorithm | None = None,
     group: SampleGroup = LOCAL,
+    average: PolicyAverage | None = None,
 ) -> None:
     """Write the checkpoint of ``state`` (atomically: a crash keeps the previous one).
 
@@ -401,6 +416,7 @@ def save_run(
             what the policy was trained on and with.
         group: every process calls this (the shard generators' states of all of them are
             gathered); process 0 alone writes the file.
+        average: the run's running mean of the policy, stored once it holds an iterate.
     """
     rng = {"train": _generator_states(state.train_gens, state.shards, group)}
     rng["eval"] = _generator_states(state.eval_gens, state.shards, group)
@@ -416,6 +432,8 @@ def save_run(
         "elapsed_s": elapsed_s,
         **_descriptions(task=task, algorithm=algorithm),
     }
+    if average is not None and average.count:
+        extra[AVERAGE_KEY] = average.to_plain()
     save_checkpoint(path, policy=policy, iteration=state.iteration, extra=extra)
 
 
@@ -448,11 +466,19 @@ def _descriptions(**parts: Any) -> dict[str, Any]:
 
 
 def config_differences(saved: Mapping[str, Any], current: Mapping[str, Any]) -> list[str]:
-    """Settings (flattened keys) that differ between two configs, except `RESUMABLE_KEYS`."""
+    """Settings (flattened keys) that differ between two configs, except `RESUMABLE_KEYS`.
+
+    A key the saved config lacks matches a null one: options added since are off when null,
+    so a checkpoint of an earlier release continues under today's defaults.
+    """
     old, new = flatten_config(saved), flatten_config(current)
     keys = sorted((set(old) | set(new)) - set(RESUMABLE_KEYS))
     pairs = [(k, old.get(k, "(unset)"), new.get(k, "(unset)")) for k in keys]
-    return [f"{k}: {a!r} -> {b!r}" for k, a, b in pairs if a != b]
+    return [
+        f"{k}: {a!r} -> {b!r}"
+        for k, a, b in pairs
+        if a != b and not (a == "(unset)" and b == "null")
+    ]
 
 
 def latest_evaluation(history: list[dict[str, float]]) -> dict[str, float]:
