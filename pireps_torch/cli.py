@@ -180,6 +180,11 @@ def build(cfg: DictConfig) -> dict[str, Any]:
     """
     for key, check in TOP_LEVEL_CHECKS.items():
         check(cfg.get(key))
+    if cfg.get("average_from") is not None and cfg.average_from > cfg.iterations:
+        raise ConfigError(
+            f"average_from={cfg.average_from} is past iterations={cfg.iterations}: the run "
+            "would never average (null turns averaging off)"
+        )
     try:
         resolve_dtype(cfg.dtype)
     except ValueError as err:

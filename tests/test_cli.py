@@ -91,6 +91,8 @@ def test_every_algorithm_and_policy_config_builds(algorithm, policy):
         ("task.reward_steps=100", "task.reward_steps must be <= horizon + 1 = 71, got 100"),
         ("progress=maybe", "progress must be true or false, got 'maybe'"),
         ("shards=0", "shards must be null or an integer >= 1, got 0"),
+        ("average_from=0", "average_from must be an integer >= 1, got 0"),
+        ("average_from=151", "average_from=151 is past iterations=150"),
         ("resume=true", "resume must be null, 'auto' or a run directory, got True"),
         ("device=tpu", "device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got 'tpu'"),
         ("device=cuda:x", "device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got 'cuda:x'"),
