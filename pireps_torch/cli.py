@@ -63,6 +63,7 @@ from pireps_torch.launch import (
 from pireps_torch.tasks.base import resolve_dtype
 from pireps_torch.threads import apply_config_threads, check_threads
 from pireps_torch.training import ProgressCallback, Trainer, TrainingFailed
+from pireps_torch.training.averaging import check_average_from
 from pireps_torch.training.resources import directory_busy, hold_directory
 from pireps_torch.validation import (
     ConfigError,
@@ -90,11 +91,6 @@ def _check_shards(value: Any) -> None:
         raise ConfigError(f"shards must be null or an integer >= 1, got {value!r}")
 
 
-def _check_average_from(value: Any) -> None:
-    if value is not None:
-        check_positive_int("average_from", value)
-
-
 TOP_LEVEL_CHECKS = {
     "iterations": lambda v: check_positive_int("iterations", v),
     "eval_every": lambda v: check_positive_int("eval_every", v),
@@ -105,7 +101,6 @@ TOP_LEVEL_CHECKS = {
     "resume": _check_resume,
     "threads": check_threads,
     "shards": _check_shards,
-    "average_from": _check_average_from,
 }
 
 
@@ -180,11 +175,7 @@ def build(cfg: DictConfig) -> dict[str, Any]:
     """
     for key, check in TOP_LEVEL_CHECKS.items():
         check(cfg.get(key))
-    if cfg.get("average_from") is not None and cfg.average_from > cfg.iterations:
-        raise ConfigError(
-            f"average_from={cfg.average_from} is past iterations={cfg.iterations}: the run "
-            "would never average (null turns averaging off)"
-        )
+    check_average_from(cfg.get("average_from"), cfg.iterations)
     try:
         resolve_dtype(cfg.dtype)
     except ValueError as err:

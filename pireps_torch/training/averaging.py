@@ -19,9 +19,25 @@ import torch
 
 from pireps_torch.checkpoint import AVERAGE_KEY, CheckpointError, check_policy_state
 from pireps_torch.policies.base import Policy
-from pireps_torch.validation import check_positive_int
+from pireps_torch.validation import ConfigError, check_positive_int
 
 CHECKPOINT_KEY = AVERAGE_KEY  # the checkpoint's entry: {"count": …, "state": …}
+
+
+def check_average_from(average_from: int | None, iterations: int) -> None:
+    """``average_from``: None, or an iteration from 1 to ``iterations``.
+
+    Raises:
+        ConfigError: naming the value.
+    """
+    if average_from is None:
+        return
+    check_positive_int("average_from", average_from)
+    if average_from > iterations:
+        raise ConfigError(
+            f"average_from={average_from} is past iterations={iterations}: the run would "
+            "never average (null turns averaging off)"
+        )
 
 
 class PolicyAverage:
@@ -97,4 +113,4 @@ class PolicyAverage:
         self.count = count
 
 
-__all__ = ["CHECKPOINT_KEY", "PolicyAverage"]
+__all__ = ["CHECKPOINT_KEY", "PolicyAverage", "check_average_from"]

@@ -49,7 +49,7 @@ from pireps_torch.logger import RunLogger
 from pireps_torch.policies.base import Policy, check_fit_accepts_group
 from pireps_torch.tasks.base import Task
 from pireps_torch.training import persistence
-from pireps_torch.training.averaging import PolicyAverage
+from pireps_torch.training.averaging import PolicyAverage, check_average_from
 from pireps_torch.training.callbacks import (
     Callback,
     IterationFunction,
@@ -148,13 +148,7 @@ class Trainer:
         average_from: int | None = None,
     ) -> None:
         check_positive_int("iterations", iterations)
-        if average_from is not None:
-            check_positive_int("average_from", average_from)
-            if average_from > iterations:
-                raise ConfigError(
-                    f"average_from={average_from} is past iterations={iterations}: the run "
-                    "would never average (null turns averaging off)"
-                )
+        check_average_from(average_from, iterations)
         check_positive_int("eval_every", eval_every)
         check_int_at_least("eval_samples", eval_samples, 1)
         check_positive_int("checkpoint_every", checkpoint_every)
