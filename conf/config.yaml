@@ -13,7 +13,7 @@ eval_every: 50          # evaluate the mean policy every k iterations (and at 0 
 eval_samples: 1000      # fresh noisy rollouts per evaluation
 checkpoint_every: 10    # write checkpoint.pt every k iterations (and at the end)
 average_from: null      # from iteration k on, evaluate and keep the running mean of the policy
-                        #   over the iterations (Polyak averaging; docs/defaults.md). null: off
+                        #   over the iterations (Polyak averaging; docs/quad_link.md). null: off
 device: cpu             # cpu | cuda | cuda:N
 dtype: float64          # float64 | float32 (rollouts and policy; the dual is always float64)
 threads: auto           # math threads: auto (no more than the CPUs this job may use and its

@@ -73,7 +73,8 @@ def train(
             fresh run, the checkpoint's on resume); see `Trainer`.
         average_from: from this iteration on, also keep the running mean of the policy
             after each update, evaluate it and return it from `load_policy` (None: off;
-            `pireps_torch.training.averaging`).
+            `pireps_torch.training.averaging`). ``policy`` itself ends as the last
+            iterate; the run's result is ``load_policy(output_dir)``.
 
     Returns:
         The run's summary, as in metrics.json: ``status``, ``final`` (the last evaluation's

@@ -1,11 +1,25 @@
-"""What several test modules share: composing the project's Hydra config (conf/), and a
-linear-quadratic task with coupled states and controls."""
+"""What several test modules share: composing the project's Hydra config (conf/), a tiny
+training problem, and a linear-quadratic task with coupled states and controls."""
 
 from __future__ import annotations
 
 from hydra import compose, initialize_config_module
 
-from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask
+from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_integrator
+
+
+def tiny_run_parts():
+    """(task, policy, algorithm) of a run that takes well under a second: the double
+    integrator with 12 steps, a linear-Gaussian policy, PI-REPS with 48 samples."""
+    from pireps_torch.algorithms import PIREPS
+    from pireps_torch.policies import LinearGaussianPolicy
+
+    task = double_integrator(horizon=12)
+    policy = LinearGaussianPolicy(
+        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim
+    )
+    return task, policy, PIREPS(num_samples=48)
+
 
 # Model-based PI-REPS on a short linear-quadratic task: few real rollouts, 200 virtual ones.
 MODEL_BASED_LQ = (

@@ -6,12 +6,10 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import tiny_run_parts
 
-from pireps_torch.algorithms import PIREPS
 from pireps_torch.api import train
 from pireps_torch.checkpoint import AVERAGE_KEY, load_checkpoint, load_policy, save_checkpoint
-from pireps_torch.policies import LinearGaussianPolicy
-from pireps_torch.tasks.linear_quadratic import double_integrator
 from pireps_torch.training import Callback
 from pireps_torch.training.averaging import PolicyAverage
 from pireps_torch.training.persistence import config_differences
@@ -21,11 +19,7 @@ pytestmark = pytest.mark.usefixtures("one_math_thread")
 
 
 def _parts():
-    task = double_integrator(horizon=12)
-    policy = LinearGaussianPolicy(
-        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim
-    )
-    return task, policy, PIREPS(num_samples=48)
+    return tiny_run_parts()
 
 
 class Iterates(Callback):
@@ -142,24 +136,22 @@ def test_average_from_past_the_run_is_refused(tmp_path):
         train(task, policy, algorithm, iterations=6, output_dir=tmp_path, average_from=0)
 
 
+def _resume(parts, run_dir, **kwargs):
+    task, policy, algorithm = parts
+    return train(
+        task, policy, algorithm, iterations=5, output_dir=run_dir, resume_from=run_dir, **kwargs
+    )
+
+
 def test_resuming_with_another_average_from_is_refused(tmp_path):
-    task, policy, algorithm = _parts()
+    task, policy, algorithm = parts = _parts()
     train(task, policy, algorithm, iterations=3, output_dir=tmp_path, eval_samples=16)
     with pytest.raises(ConfigError, match="average_from"):
-        train(
-            task,
-            policy,
-            algorithm,
-            iterations=5,
-            output_dir=tmp_path,
-            resume_from=tmp_path,
-            eval_samples=16,
-            average_from=2,
-        )
+        _resume(parts, tmp_path, eval_samples=16, average_from=2)
 
 
 def test_a_malformed_mean_in_the_checkpoint_is_refused(tmp_path):
-    task, policy, algorithm = _parts()
+    task, policy, algorithm = parts = _parts()
     kwargs = {"eval_samples": 16, "average_from": 2}
     train(task, policy, algorithm, iterations=3, output_dir=tmp_path, **kwargs)
     payload = load_checkpoint(tmp_path)
@@ -168,15 +160,7 @@ def test_a_malformed_mean_in_the_checkpoint_is_refused(tmp_path):
     extra = {k: v for k, v in payload.items() if k not in own}
     save_checkpoint(tmp_path / "checkpoint.pt", policy=policy, iteration=3, extra=extra)
     with pytest.raises(ConfigError, match=r"count is 7, average_from=2 at iteration 3 gives 2"):
-        train(
-            task,
-            policy,
-            algorithm,
-            iterations=5,
-            output_dir=tmp_path,
-            resume_from=tmp_path,
-            **kwargs,
-        )
+        _resume(parts, tmp_path, **kwargs)
 
 
 def test_a_setting_the_saved_config_lacks_matches_null():

@@ -11,16 +11,15 @@ import sys
 
 import pytest
 import torch
+from helpers import tiny_run_parts
 from hydra import initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from hydra.types import RunMode
 
-from pireps_torch.algorithms import PIREPS
 from pireps_torch.api import train
 from pireps_torch.checkpoint import load_checkpoint, load_policy
 from pireps_torch.cli import _sweep_jobs
 from pireps_torch.policies import LinearGaussianPolicy
-from pireps_torch.tasks.linear_quadratic import double_integrator
 from pireps_torch.training import Callback, Trainer
 
 SELF_DESCRIBING = hasattr(LinearGaussianPolicy, "constructor_arguments")
@@ -31,11 +30,7 @@ pytestmark = pytest.mark.usefixtures("one_math_thread")
 
 
 def _parts():
-    task = double_integrator(horizon=12)
-    policy = LinearGaussianPolicy(
-        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim
-    )
-    return task, policy, PIREPS(num_samples=48)
+    return tiny_run_parts()
 
 
 def test_train_in_one_call_writes_the_run(tmp_path):

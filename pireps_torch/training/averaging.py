@@ -1,6 +1,6 @@
 """The running mean of the policy over the last iterations (Polyak–Ruppert averaging).
 
-Beyond the paper (docs/defaults.md). Near convergence each PI-REPS update refits the policy
+Beyond the paper (docs/quad_link.md). Near convergence each PI-REPS update refits the policy
 from N fresh samples, so the iterates scatter around their limit with the noise of a
 weighted fit from N samples. Their running mean over K iterations has about 1/K of that
 scatter: with ``average_from`` set, the `Trainer` keeps it from that iteration on,
