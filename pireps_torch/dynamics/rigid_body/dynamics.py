@@ -1,9 +1,11 @@
 """`RigidBodyDynamics`: a robot from an MJCF or URDF file as a batched `Dynamics` (docs/algorithm.md §1).
 
 x = [q, q̇] (size 2n), ũ = one control per actuator (size k). Each control step of dt holds ũ
-and takes ``substeps`` semi-implicit Euler steps of h = dt / substeps, q̇ ← q̇ + h q̈(q, q̇, ũ),
-q ← q + h q̇, as `NLinkPendulum` does and as MuJoCo's Euler integrator does with
-``eulerdamp`` disabled. q̈ solves M(q) q̈ = τ − c(q, q̇) (forward.py), with the torques
+and takes ``substeps`` steps of h = dt / substeps: semi-implicit Euler (the default),
+q̇ ← q̇ + h q̈(q, q̇, ũ), q ← q + h q̇, as `NLinkPendulum` does and as MuJoCo's Euler integrator
+does with ``eulerdamp`` disabled; or (``integrator="rk4"``) the classic fourth-order
+Runge–Kutta step on (q, q̇) that MuJoCo's RK4 integrator takes (damping explicit), so a
+model with ``integrator="RK4"`` and ``substeps`` = dt / its timestep steps as MuJoCo does. q̈ solves M(q) q̈ = τ − c(q, q̇) (forward.py), with the torques
 τ = gear · clip(ũ, ctrlrange) (or the affine actuator force, model.py) − damping·q̇ −
 stiffness·(q − spring_reference): the saturation is part of the dynamics, as §1 requires.
 """
@@ -65,12 +67,36 @@ def load_model(
     return model
 
 
+INTEGRATORS = ("semi_implicit_euler", "rk4")
+
+
 def _substep(
     c: TreeTensors, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor, h: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One semi-implicit Euler step of h; q, qd (B, n), u (B, k) → (q, qd)."""
     qd = qd + h * forward_dynamics(c, q, qd, joint_torque(c, q, qd, u))
     return q + h * qd, qd
+
+
+def _rk4_substep(
+    c: TreeTensors, q: torch.Tensor, qd: torch.Tensor, u: torch.Tensor, h: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One classic Runge–Kutta step of h on (q, q̇) with ũ held, as MuJoCo's mj_RungeKutta
+    (tableau c = (0, ½, ½, 1), weights (1, 2, 2, 1)/6); q, qd (B, n), u (B, k) → (q, qd)."""
+
+    def accel(qs: torch.Tensor, qds: torch.Tensor) -> torch.Tensor:
+        return forward_dynamics(c, qs, qds, joint_torque(c, qs, qds, u))
+
+    a1 = accel(q, qd)
+    v2 = qd + 0.5 * h * a1
+    a2 = accel(q + 0.5 * h * qd, v2)
+    v3 = qd + 0.5 * h * a2
+    a3 = accel(q + 0.5 * h * v2, v3)
+    v4 = qd + h * a3
+    a4 = accel(q + h * v3, v4)
+    q_next = q + (h / 6.0) * (qd + 2.0 * v2 + 2.0 * v3 + v4)
+    qd_next = qd + (h / 6.0) * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    return q_next, qd_next
 
 
 class RigidBodyDynamics:
@@ -83,7 +109,8 @@ class RigidBodyDynamics:
         path: the robot's .xml/.mjcf (MJCF, compiled by MuJoCo) or .urdf file; unsupported
             content (ball or free joints, tendons, …: mjcf.py, urdf.py) is refused here.
         dt: seconds per control step; the control is held constant over it.
-        substeps: semi-implicit Euler steps of dt / substeps per control step.
+        substeps: integration steps of dt / substeps per control step.
+        integrator: "semi_implicit_euler" or "rk4" (the module docstring).
         gravity: world-frame gravity in m/s²; None keeps the file's (URDF: (0, 0, −9.81)).
         dtype: floating dtype of every computation.
         device: device of every computation.
@@ -98,6 +125,7 @@ class RigidBodyDynamics:
         path: str | os.PathLike,
         dt: float,
         substeps: int = 10,
+        integrator: str = "semi_implicit_euler",
         gravity: Sequence[float] | None = None,
         dtype: torch.dtype | str = "float64",
         device: str | torch.device = "cpu",
@@ -111,12 +139,15 @@ class RigidBodyDynamics:
         ):
             raise ConfigError(f"dt must be > 0 and finite, got {dt!r}")  # fmt: skip
         check_positive_int("substeps", substeps)
+        if integrator not in INTEGRATORS:
+            raise ConfigError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
         check_bool("compile", compile)
         self.model = load_model(path, gravity=gravity)
         if self.model.num_actuators == 0:
             raise ValueError(f"{os.fspath(path)}: the model has no actuators to control")
         self.path = os.fspath(path)
-        self.dt, self.substeps = float(dt), substeps
+        self.dt, self.substeps, self.integrator = float(dt), substeps, integrator
+        self._step_fn = _rk4_substep if integrator == "rk4" else _substep
         self.gravity = None if gravity is None else [float(g) for g in gravity]
         self.dtype, self.device = resolve_dtype(dtype), torch.device(device)
         self.compile = compile
@@ -136,7 +167,7 @@ class RigidBodyDynamics:
         """The constructor's keyword arguments as plain values."""
         return {
             "path": self.path, "dt": self.dt, "substeps": self.substeps,
-            "gravity": self.gravity, "dtype": str(self.dtype).removeprefix("torch."),
+            "integrator": self.integrator, "gravity": self.gravity, "dtype": str(self.dtype).removeprefix("torch."),
             "device": str(self.device), "compile": self.compile,
         }  # fmt: skip
 
@@ -224,12 +255,14 @@ class RigidBodyDynamics:
         return torch.cat((q, qd), -1).reshape(*batch, self.state_dim)
 
     def _substep_fn(self, x: torch.Tensor, u: torch.Tensor):
-        """`_substep`, compiled once (dynamic batch size) when ``compile`` and no gradient."""
+        """The integrator's substep, compiled once (dynamic batch size) when ``compile`` and no
+        gradient."""
+        substep = self._step_fn
         needs_grad = torch.is_grad_enabled() and (x.requires_grad or u.requires_grad)
         if not self.compile or needs_grad or self._compiled is False:
-            return _substep
+            return substep
         if self._compiled is None:
-            compiled = torch.compile(_substep, dynamic=True)
+            compiled = torch.compile(substep, dynamic=True)
 
             def guarded(*args):
                 try:
@@ -240,7 +273,7 @@ class RigidBodyDynamics:
                         "torch.compile of the rigid-body substep failed (%s: %s); running eagerly",
                         type(error).__name__, str(error).splitlines()[0] if str(error) else "",
                     )  # fmt: skip
-                    return _substep(*args)
+                    return substep(*args)
 
             self._compiled = guarded
         return self._compiled
