@@ -12,6 +12,7 @@ from pireps_torch.tasks.bimodal import ObstacleTask
 from pireps_torch.tasks.linear_quadratic import LinearQuadraticTask, double_integrator
 from pireps_torch.tasks.robot import RobotTask
 from pireps_torch.tasks.swingup import SwingUpTask
+from pireps_torch.tasks.torch_native import TorchNativeRobotTask
 
 __all__ = [
     "HasBalanceError",
@@ -21,6 +22,7 @@ __all__ = [
     "SwingUpTask",
     "Task",
     "TaskDefaults",
+    "TorchNativeRobotTask",
     "control_noise_cov",
     "double_integrator",
     "resolve_dtype",

@@ -9,7 +9,7 @@ distribution and a success test. ``pireps-train task=mujoco task.model=<file> ..
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -351,8 +351,16 @@ class RobotTask:
         """The quadratic costs on the last ``reward_steps`` states (velocity cost on the last
         ``velocity_steps``, × ``final_scale`` on the last ``final_steps``), (T+1, N, n) →
         (T+1, N)."""
+        return self.reward_from_errors(states, self.errors)
+
+    def reward_from_errors(
+        self, states: torch.Tensor, errors: Callable[[torch.Tensor], dict[str, torch.Tensor]]
+    ) -> torch.Tensor:
+        """`reward` with the squared target errors of the window computed by ``errors`` (a
+        function like `errors`), e.g. a differentiable stand-in's (tasks/torch_native.py),
+        (T+1, N, n) → (T+1, N)."""
         window = states[-self.reward_steps :]
-        errors = self.errors(window)
+        errors = errors(window)
         nq, nv = self.dynamics.nq, self.dynamics.nv
         cost = window.new_zeros(window.shape[:-1])
         if self.velocity_weight:
