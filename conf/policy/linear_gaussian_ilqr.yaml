@@ -7,6 +7,8 @@ defaults:
   - _self_
 _target_: pireps_torch.algorithms.ilqr.ilqr_policy
 task: ${task}             # the task whose model and reward iLQR differentiates
+model: null               # a differentiable stand-in of the task to solve on instead (null: the task)
+initial_trajectory: null  # a file with a nominal {states, controls} to start iLQR from (null: zero controls)
 solver:
   _target_: pireps_torch.algorithms.ilqr.ILQR
   iterations: 100         # the most backward passes

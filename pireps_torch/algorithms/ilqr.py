@@ -18,6 +18,8 @@ config (``policy=linear_gaussian_ilqr``); PI-REPS then refines it.
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -385,11 +387,19 @@ class ILQR(SelfDescribing):
         *,
         initial_state: torch.Tensor | None = None,
         initial_controls: torch.Tensor | None = None,
+        initial_states: torch.Tensor | None = None,
     ) -> ILQRSolution:
         """iLQR from x̄_0 (default: `mean_initial_state`) and ū (default: zeros).
 
+        With ``initial_states`` (a nominal x̄_0 … x̄_T for ``initial_controls``, e.g. from
+        another model or a trajectory that starts elsewhere), the first backward pass is taken
+        around that trajectory as given, and the first forward pass from x̄_0 follows it with
+        that pass's feedback (u = ū + α k + K (x − x̄)), instead of replaying ū open loop: a
+        nominal through an unstable region stays usable. The first step is accepted whatever
+        its cost (the given trajectory need not start at x̄_0).
+
         Shapes:
-            initial_state (n,), initial_controls (T, m).
+            initial_state (n,), initial_controls (T, m), initial_states (T+1, n).
 
         Raises:
             ValueError: wrong shapes or non-finite values. NotDifferentiableError: the
@@ -419,6 +429,20 @@ class ILQR(SelfDescribing):
             controls = initial_controls.to(torch.float64)
         if not (torch.isfinite(x0).all() and torch.isfinite(controls).all()):
             raise ValueError("initial_state and initial_controls must be finite")
+        if initial_states is not None:
+            if initial_controls is None:
+                raise ValueError("initial_states needs the initial_controls that go with it")
+            if not isinstance(initial_states, torch.Tensor) or initial_states.shape != (
+                horizon + 1,
+                n,
+            ):
+                got = getattr(initial_states, "shape", type(initial_states).__name__)
+                raise ValueError(
+                    f"initial_states must be a tensor of shape (T+1={horizon + 1}, n={n}), got "
+                    f"{tuple(got) if isinstance(got, torch.Size) else got}"
+                )
+            if not torch.isfinite(initial_states).all():
+                raise ValueError("initial_states must be finite")
         x0 = x0.to(**kw)
         limit = _limits(task)
         if limit is not None:
@@ -427,12 +451,17 @@ class ILQR(SelfDescribing):
         scale = float(r.diagonal().mean())
         alphas = 0.5 ** torch.arange(self.line_search, dtype=torch.float64, device=x0.device)
         with torch.no_grad():
-            states, controls = self.simulate(task, x0, controls)
-            states, controls = states[0], controls[0]
+            if initial_states is None:
+                states, controls = self.simulate(task, x0, controls)
+                states, controls = states[0], controls[0]
+            else:
+                states = initial_states.to(**kw)
             cost = float(self.cost(task, states[None], controls[None], r, lead=self.reward_lead)[0])
         if not math.isfinite(cost):
             raise ValueError(f"the initial controls give a non-finite cost {cost}")
         costs, mu, converged, passes = [cost], 0.0, False, 0
+        if initial_states is not None:
+            cost = math.inf  # accept the first forward pass from x̄_0, whatever its cost
         gains = torch.zeros(horizon, m, n, dtype=torch.float64, device=kw["device"])
         for _ in range(self.iterations):
             passes += 1
@@ -461,7 +490,7 @@ class ILQR(SelfDescribing):
             if not accepted:
                 break
             new_cost = float(trial[best])
-            decrease = (cost - new_cost) / max(abs(cost), 1e-12)
+            decrease = (cost - new_cost) / max(abs(cost), 1e-12) if math.isfinite(cost) else 1.0
             states, controls, cost = trial_states[best], trial_controls[best], new_cost
             costs.append(cost)
             if best == 0:  # a full step: relax the regularisation, to none at all
@@ -496,10 +525,32 @@ class ILQR(SelfDescribing):
 _CACHE: dict[str, ILQRSolution] = {}
 
 
+def load_trajectory(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nominal ``states`` (T+1, n) and ``controls`` (T, m) of a file written by
+    ``torch.save({"states": …, "controls": …}, path)`` (read with ``weights_only=True``).
+
+    Raises:
+        FileNotFoundError: no such file. ValueError: the file lacks either tensor.
+    """
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"initial_trajectory: {os.fspath(path)!r} does not exist")
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(data, dict) or not all(
+        isinstance(data.get(k), torch.Tensor) for k in ("states", "controls")
+    ):
+        raise ValueError(
+            f"initial_trajectory: {os.fspath(path)!r} must hold a dict with tensors 'states' "
+            "(T+1, n) and 'controls' (T, m)"
+        )
+    return data["states"].to(torch.float64), data["controls"].to(torch.float64)
+
+
 def ilqr_policy(
     *,
     task: Task,
     solver: ILQR | None = None,
+    model: Task | None = None,
+    initial_trajectory: str | None = None,
     horizon: int,
     state_dim: int,
     action_dim: int,
@@ -516,8 +567,15 @@ def ilqr_policy(
     config that is validated and then built solves once.
 
     Args:
-        task: the task whose model and reward iLQR uses (its dims must match the policy's).
+        task: the task the policy is for (its dims must match the policy's); iLQR uses its
+            model and reward unless ``model`` is given.
         solver: the `ILQR` settings (None: the defaults).
+        model: a differentiable stand-in of ``task`` that iLQR solves on instead (the same
+            horizon and dimensions), e.g. `pireps_torch.tasks.TorchNativeRobotTask` for a
+            MuJoCo task; None: ``task`` itself.
+        initial_trajectory: a file with a nominal trajectory (`load_trajectory`) to start
+            iLQR from (`ILQR.solve`'s ``initial_states`` and ``initial_controls``); None:
+            zero controls.
         horizon, state_dim, action_dim, init_std, min_std, ridge, feedback, dtype, device:
             `LinearGaussianPolicy`'s; with ``feedback=False`` only the nominal controls ū_t
             are used (K_t ≡ 0).
@@ -528,6 +586,12 @@ def ilqr_policy(
     for key, value in dims.items():
         if given[key] != value:
             raise ValueError(f"{key}={given[key]} does not fit the task, whose {key} is {value}")
+    solved = task if model is None else model
+    for key, value in dims.items():
+        if getattr(solved, key) != value:
+            raise ValueError(
+                f"model.{key}={getattr(solved, key)} does not fit the task, whose {key} is {value}"
+            )
     policy = LinearGaussianPolicy(
         horizon=horizon,
         state_dim=state_dim,
@@ -539,12 +603,133 @@ def ilqr_policy(
         dtype=dtype,
         device=device,
     )
-    key = repr((describe(task), describe(solver)))
+    key = repr((describe(solved), describe(solver), initial_trajectory))
     if key not in _CACHE:
-        _CACHE[key] = solver.solve(task)
+        if initial_trajectory is None:
+            _CACHE[key] = solver.solve(solved)
+        else:
+            states, controls = load_trajectory(initial_trajectory)
+            _CACHE[key] = solver.solve(solved, initial_controls=controls, initial_states=states)
     solution = _CACHE[key]
     if feedback:
         policy.initialise(offset=solution.offset, gain=solution.gain)
     else:
         policy.initialise(offset=solution.controls, gain=torch.zeros_like(solution.gain))
+    return policy
+
+
+def tracking_law(
+    task: Task,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    *,
+    state_weight: Sequence[float],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The time-varying LQR that tracks a nominal trajectory of ``task``'s model.
+
+    With A_t, B_t of the model along (x̄_t, ū_t) (`linearise_dynamics`), the state cost
+    Q = diag(``state_weight``) on every state and the control cost R = λ Σ_ε⁻¹ of a
+    deterministic policy (docs/algorithm.md §1), the Riccati recursion of Σ_t δxᵀQδx + δuᵀRδu
+    gives u_t = ū_t + K_t (x − x̄_t), returned as offset k_t = ū_t − K_t x̄_t and gain K_t.
+    The box is left to the system's saturation (a nominal inside the limits keeps room for
+    the feedback). Unlike the iLQR law, whose gains come from the task's own cost and vanish
+    where a nominal control sits at its limit, these hold the whole nominal.
+
+    Shapes:
+        states (T+1, n), controls (T, m) → offset (T, m), gain (T, m, n), float64.
+
+    Raises:
+        ValueError: wrong shapes, a weight that is negative or not finite, or non-finite
+            trajectories. NotDifferentiableError: the model has no autograd derivatives.
+    """
+    n, m = task.state_dim, task.action_dim
+    if states.ndim != 2 or states.shape[-1] != n or controls.shape != (states.shape[0] - 1, m):
+        raise ValueError(
+            f"states (T+1, n={n}) and controls (T, m={m}) expected, got {tuple(states.shape)} "
+            f"and {tuple(controls.shape)}"
+        )
+    weight = torch.as_tensor(list(state_weight), dtype=torch.float64)
+    if weight.shape != (n,) or not bool(torch.isfinite(weight).all() and (weight >= 0).all()):
+        raise ValueError(f"state_weight must be {n} finite numbers >= 0, got {list(state_weight)}")
+    if not bool(torch.isfinite(states).all() and torch.isfinite(controls).all()):
+        raise ValueError("the nominal states and controls must be finite")
+    states, controls = states.to(torch.float64), controls.to(torch.float64)
+    dtype = task.noise_cov.dtype
+    a, b = linearise_dynamics(task.dynamics, states[:-1].to(dtype), controls.to(dtype))
+    lxx = torch.diag(weight).expand(states.shape[0], n, n).clone()
+    step = ILQR().backward_pass(
+        lx=torch.zeros_like(states),
+        lxx=lxx,
+        a=a,
+        b=b,
+        r=control_cost_matrix(task),
+        controls=controls,
+        mu=0.0,
+        limit=None,
+    )
+    if step is None:  # Q ⪰ 0 and R ≻ 0: Q_uu is positive definite
+        raise ValueError("the tracking Riccati recursion failed: R must be positive definite")
+    gain = step[1]
+    return controls - torch.einsum("tmn,tn->tm", gain, states[:-1]), gain
+
+
+def tracking_policy(
+    *,
+    task: Task,
+    trajectory: str,
+    state_weight: Sequence[float],
+    model: Task | None = None,
+    horizon: int,
+    state_dim: int,
+    action_dim: int,
+    init_std: float = 1.0,
+    min_std: float = 1e-3,
+    ridge: float = 1e-8,
+    feedback: bool = True,
+    dtype: torch.dtype | str = torch.float64,
+    device: str | torch.device = "cpu",
+) -> LinearGaussianPolicy:
+    """A `LinearGaussianPolicy` whose k_t, K_t are the `tracking_law` of a nominal trajectory
+    (Σ_t = init_std² I), for a config (``policy=linear_gaussian_tracking``).
+
+    Args:
+        task: the task the policy is for (its dims must match the policy's).
+        trajectory: a file with the nominal (`load_trajectory`), at least T steps long; the
+            law of its first T steps is used (a longer nominal, e.g. resting at the goal
+            after T, gives the last steps the gains of a longer horizon).
+        state_weight: Q's diagonal, one weight per state dimension.
+        model: a differentiable stand-in of ``task`` whose linearisation is used (e.g.
+            `pireps_torch.tasks.TorchNativeRobotTask`); None: ``task`` itself.
+        horizon, state_dim, action_dim, init_std, min_std, ridge, feedback, dtype, device:
+            `LinearGaussianPolicy`'s; with ``feedback=False`` only the nominal controls.
+    """
+    dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
+    given = {"horizon": horizon, "state_dim": state_dim, "action_dim": action_dim}
+    for key, value in dims.items():
+        if given[key] != value:
+            raise ValueError(f"{key}={given[key]} does not fit the task, whose {key} is {value}")
+    states, controls = load_trajectory(trajectory)
+    if controls.shape[0] < horizon or states.shape[0] != controls.shape[0] + 1:
+        raise ValueError(
+            f"trajectory {trajectory!r}: {controls.shape[0]} controls and {states.shape[0]} "
+            f"states, expected at least T = {horizon} controls and one state more"
+        )
+    offset, gain = tracking_law(
+        task if model is None else model, states, controls, state_weight=state_weight
+    )
+    policy = LinearGaussianPolicy(
+        horizon=horizon,
+        state_dim=state_dim,
+        action_dim=action_dim,
+        init_std=init_std,
+        min_std=min_std,
+        ridge=ridge,
+        feedback=feedback,
+        dtype=dtype,
+        device=device,
+    )
+    if feedback:
+        policy.initialise(offset=offset[:horizon], gain=gain[:horizon])
+    else:
+        policy.initialise(offset=controls[:horizon], gain=torch.zeros_like(gain[:horizon]))
     return policy
