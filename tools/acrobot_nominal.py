@@ -1,29 +1,26 @@
-"""A nominal swing-up and catch of the acrobot from hanging at rest, for the iLQR start.
+"""A nominal swing-up and catch of the acrobot from hanging at rest, for the tracking-law start.
 
-    python tools/acrobot_nominal.py --out runs/acrobot_nominal.pt [--search 6000] [--seed 0] [--extra-steps 30]
+    python tools/acrobot_nominal.py --out runs/acrobot_nominal.pt [--search 6000] [--seed 0] \
+        [--extra-steps 30] [--score 500]
 
 iLQR from hanging finds only swinging-through local optima on this model (docs/robots.md),
 so the catch is built backwards. A damped mechanical system run backwards in time is the
-same system with the damping negated (velocities reversed), so:
+same system with the damping negated and the velocities reversed: MuJoCo's acrobot with
+``dof_damping`` negated starts a hair away from upright at rest, is held at u = 0 for
+``hold`` steps while it falls off the top, and is then driven down by an energy-removing
+elbow law u = c · tanh(−k q̇₂) (c = ``--cap`` < 1 leaves the feedback room to act). Read
+backwards, each such run is a swing-up that arrives at the top along its stable manifold and
+rests there. ``--search`` random draws of (k, the direction and size of the first offset,
+hold) whose first ``--window`` states stay within 0.1 m of the target are scored by how
+close the run ends to hanging at rest (mod 2π, velocities weighted ½); the best is kept
+(with the defaults its start is 0.11 from x̄₀) and ``--extra-steps`` states resting at the
+top are appended after T (upright at rest is an equilibrium at u = 0).
 
-1. *Time reversal.* MuJoCo's acrobot with ``dof_damping`` negated starts a hair away from
-   upright at rest and is driven down by an energy-removing elbow law
-   u = c · tanh(−k q̇₂) (c = ``--cap`` < 1 leaves the feedback room to act), after
-   ``hold`` steps of u = 0; read backwards, each such run is a swing-up that arrives at the
-   top along its stable manifold and rests there. Random draws of (k, the direction and
-   size of the first offset, hold) are scored by how close the run ends to hanging at rest
-   (mod 2π); the best is kept (its start differs from x̄₀ by a few hundredths of a rad and
-   rad/s).
-2. *Continuation in x₀.* iLQR (`ILQR.solve` with ``initial_states``) on the torch-native
-   stand-in of the task (`TorchNativeRobotTask`, with the experiment's cost) from that
-   trajectory's own start, then from starts moved towards x̄₀ (the mean of the task's x₀) in
-   steps that halve while a step loses the catch (tip RMS over the last 20 states above
-   ``--keep``, or a cost above ``--cost-ratio`` × the first), and a final solve from x̄₀;
-   the stand-in has ``--extra-steps`` states after T scored as its last (`TorchNativeRobotTask`)
-   and the nominal keeps within ``--limit-fraction`` of the torque limit (`ILQR`).
-
-The file holds ``states`` (T+1, n) and ``controls`` (T, m) of the final nominal, the input of
-``policy.initial_trajectory`` (conf/experiment/acrobot_ilqr.yaml). Prints each step.
+The file holds ``states`` (T+E+1, n) and ``controls`` (T+E, m), the input of
+``policy.trajectory`` of conf/experiment/acrobot_tracking.yaml (`tracking_policy`). With
+``--score N`` the tool then evaluates that policy's law alone on N rollouts (no exploration;
+without noise from x̄₀ and from x₀'s spread, and with the task's noise from both). Prints
+the chosen run and the open-loop MuJoCo replay's gap.
 """
 
 from __future__ import annotations
@@ -110,6 +107,13 @@ def main() -> None:
     parser.add_argument(
         "--extra-steps", type=int, default=30, help="steps resting at the top appended after T"
     )
+    parser.add_argument(
+        "--score",
+        type=int,
+        default=0,
+        help="then evaluate the tracking law of +experiment=acrobot_tracking on this many "
+        "rollouts: without noise from x̄₀ and from x₀'s spread, with the noise from both",
+    )
     parser.add_argument("overrides", nargs="*", default=list(OVERRIDES))
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -133,6 +137,35 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"states": states, "controls": controls}, args.out)
     print(f"wrote {args.out} ({time.perf_counter() - start_time:.0f} s)")
+    if args.score:
+        score(args)
+
+
+def score(args) -> None:
+    """The law alone (the policy at iteration 0), the trainer's evaluation seed 1000003."""
+    from hydra.utils import instantiate
+
+    from pireps_torch.evaluation import evaluate
+
+    overrides = ["+experiment=acrobot_tracking", f"policy.trajectory={args.out}"]
+    with initialize_config_module(config_module="pireps_torch.conf", version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    policy = build(cfg)["policy"]
+    for noise, spread, velocity in (
+        (1e-9, 0.0, 0.0),
+        (1e-9, 0.05, 0.1),
+        (0.05, 0.0, 0.0),
+        (0.05, 0.05, 0.1),
+    ):
+        task = instantiate(
+            cfg.task, noise_std=noise, initial_spread=spread, initial_velocity_spread=velocity
+        )
+        gen = torch.Generator().manual_seed(1000003)
+        figures = evaluate(task, policy, args.score, generator=gen)
+        print(
+            f"law alone, sigma_w {noise:g}, x0 spread ±{spread} rad ±{velocity} rad/s: tip RMS "
+            f"{figures['target_error']:.4f} m, success {100 * figures['success_rate']:.1f}%"
+        )
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ autograd, runs the Riccati backward pass with a box-constrained step (clamped co
 no feedback), a backtracking line search and Levenberg–Marquardt regularisation of Q_uu,
 and returns the law u_t = ū_t + K_t (x − x̄_t), i.e. offset k_t = ū_t − K_t x̄_t and gain
 K_t, the parameters of a `LinearGaussianPolicy`. `ilqr_policy` builds that policy for a
-config (``policy=linear_gaussian_ilqr``); PI-REPS then refines it.
+config (``policy=linear_gaussian_ilqr``); PI-REPS then refines it. `tracking_law` and
+`tracking_policy` give instead the time-varying LQR that tracks a given nominal trajectory.
 """
 
 from __future__ import annotations
@@ -690,7 +691,8 @@ def tracking_policy(
     device: str | torch.device = "cpu",
 ) -> LinearGaussianPolicy:
     """A `LinearGaussianPolicy` whose k_t, K_t are the `tracking_law` of a nominal trajectory
-    (Σ_t = init_std² I), for a config (``policy=linear_gaussian_tracking``).
+    (Σ_t = init_std² I); a config names it as ``policy._target_`` (conf/experiment/
+    acrobot_tracking.yaml).
 
     Args:
         task: the task the policy is for (its dims must match the policy's).
