@@ -526,21 +526,30 @@ class ILQR(SelfDescribing):
 _CACHE: dict[str, ILQRSolution] = {}
 
 
-def load_trajectory(path: str | os.PathLike) -> tuple[torch.Tensor, torch.Tensor]:
+def load_trajectory(
+    path: str | os.PathLike, *, key: str = "initial_trajectory"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The nominal ``states`` (T+1, n) and ``controls`` (T, m) of a file written by
     ``torch.save({"states": …, "controls": …}, path)`` (read with ``weights_only=True``).
+
+    Args:
+        key: the setting that named the file, for the error messages.
 
     Raises:
         FileNotFoundError: no such file. ValueError: the file lacks either tensor.
     """
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"initial_trajectory: {os.fspath(path)!r} does not exist")
+        raise FileNotFoundError(
+            f"{key}: {os.fspath(path)!r} does not exist (a nominal trajectory file, "
+            "torch.save({'states': ..., 'controls': ...}); for the acrobot, "
+            "python tools/acrobot_nominal.py --out <file> writes one)"
+        )
     data = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(data, dict) or not all(
         isinstance(data.get(k), torch.Tensor) for k in ("states", "controls")
     ):
         raise ValueError(
-            f"initial_trajectory: {os.fspath(path)!r} must hold a dict with tensors 'states' "
+            f"{key}: {os.fspath(path)!r} must hold a dict with tensors 'states' "
             "(T+1, n) and 'controls' (T, m)"
         )
     return data["states"].to(torch.float64), data["controls"].to(torch.float64)
@@ -710,7 +719,7 @@ def tracking_policy(
     for key, value in dims.items():
         if given[key] != value:
             raise ValueError(f"{key}={given[key]} does not fit the task, whose {key} is {value}")
-    states, controls = load_trajectory(trajectory)
+    states, controls = load_trajectory(trajectory, key="trajectory")
     if controls.shape[0] < horizon or states.shape[0] != controls.shape[0] + 1:
         raise ValueError(
             f"trajectory {trajectory!r}: {controls.shape[0]} controls and {states.shape[0]} "
