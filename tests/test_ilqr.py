@@ -219,4 +219,4 @@ def test_the_policy_config_builds_the_ilqr_initialised_policy():
     assert experiment.task.num_links == 4 and experiment.task.compile
     assert experiment.policy._target_ == "pireps_torch.algorithms.ilqr.ilqr_policy"
     assert experiment.algorithm._target_ == "pireps_torch.algorithms.ScheduledPIREPS"
-    assert experiment.algorithm.num_samples_final == 2400
+    assert experiment.algorithm.num_samples_final == 3600
