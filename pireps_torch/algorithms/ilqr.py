@@ -555,6 +555,29 @@ def load_trajectory(
     return data["states"].to(torch.float64), data["controls"].to(torch.float64)
 
 
+def _checked_model(
+    task: Task, model: Task | None, *, horizon: int, state_dim: int, action_dim: int
+) -> Task:
+    """``model`` (or ``task`` when None), after checking that the policy's dimensions and the
+    model's are the task's.
+
+    Raises:
+        ValueError: naming the dimension that does not fit.
+    """
+    dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
+    given = {"horizon": horizon, "state_dim": state_dim, "action_dim": action_dim}
+    for key, value in dims.items():
+        if given[key] != value:
+            raise ValueError(f"{key}={given[key]} does not fit the task, whose {key} is {value}")
+    solved = task if model is None else model
+    for key, value in dims.items():
+        if getattr(solved, key) != value:
+            raise ValueError(
+                f"model.{key}={getattr(solved, key)} does not fit the task, whose {key} is {value}"
+            )
+    return solved
+
+
 def ilqr_policy(
     *,
     task: Task,
@@ -591,17 +614,9 @@ def ilqr_policy(
             are used (K_t ≡ 0).
     """
     solver = ILQR() if solver is None else solver
-    dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
-    given = {"horizon": horizon, "state_dim": state_dim, "action_dim": action_dim}
-    for key, value in dims.items():
-        if given[key] != value:
-            raise ValueError(f"{key}={given[key]} does not fit the task, whose {key} is {value}")
-    solved = task if model is None else model
-    for key, value in dims.items():
-        if getattr(solved, key) != value:
-            raise ValueError(
-                f"model.{key}={getattr(solved, key)} does not fit the task, whose {key} is {value}"
-            )
+    solved = _checked_model(
+        task, model, horizon=horizon, state_dim=state_dim, action_dim=action_dim
+    )
     policy = LinearGaussianPolicy(
         horizon=horizon,
         state_dim=state_dim,
@@ -714,20 +729,16 @@ def tracking_policy(
         horizon, state_dim, action_dim, init_std, min_std, ridge, feedback, dtype, device:
             `LinearGaussianPolicy`'s; with ``feedback=False`` only the nominal controls.
     """
-    dims = {"horizon": task.horizon, "state_dim": task.state_dim, "action_dim": task.action_dim}
-    given = {"horizon": horizon, "state_dim": state_dim, "action_dim": action_dim}
-    for key, value in dims.items():
-        if given[key] != value:
-            raise ValueError(f"{key}={given[key]} does not fit the task, whose {key} is {value}")
+    linearised = _checked_model(
+        task, model, horizon=horizon, state_dim=state_dim, action_dim=action_dim
+    )
     states, controls = load_trajectory(trajectory, key="trajectory")
     if controls.shape[0] < horizon or states.shape[0] != controls.shape[0] + 1:
         raise ValueError(
             f"trajectory {trajectory!r}: {controls.shape[0]} controls and {states.shape[0]} "
             f"states, expected at least T = {horizon} controls and one state more"
         )
-    offset, gain = tracking_law(
-        task if model is None else model, states, controls, state_weight=state_weight
-    )
+    offset, gain = tracking_law(linearised, states, controls, state_weight=state_weight)
     policy = LinearGaussianPolicy(
         horizon=horizon,
         state_dim=state_dim,
