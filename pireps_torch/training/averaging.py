@@ -21,8 +21,6 @@ from pireps_torch.checkpoint import AVERAGE_KEY, CheckpointError, check_policy_s
 from pireps_torch.policies.base import Policy
 from pireps_torch.validation import ConfigError, check_positive_int
 
-CHECKPOINT_KEY = AVERAGE_KEY  # the checkpoint's entry: {"count": …, "state": …}
-
 
 def check_average_from(average_from: int | None, iterations: int) -> None:
     """``average_from``: None, or an iteration from 1 to ``iterations``.
@@ -77,7 +75,7 @@ class PolicyAverage:
         return self.policy if self.count else policy
 
     def to_plain(self) -> dict[str, Any]:
-        """The checkpoint's entry (`CHECKPOINT_KEY`)."""
+        """The checkpoint's entry (`pireps_torch.checkpoint.AVERAGE_KEY`)."""
         return {"count": self.count, "state": self.policy.state_dict()}
 
     def restore(self, plain: Any, *, path: Any, iteration: int) -> None:
@@ -88,7 +86,7 @@ class PolicyAverage:
                 and ``start`` (a checkpoint written with another ``average_from``).
         """
         expected = max(0, iteration - self.start + 1)
-        where = f"checkpoint {path}: {CHECKPOINT_KEY}"
+        where = f"checkpoint {path}: {AVERAGE_KEY}"
         if plain is None:
             if expected:
                 raise CheckpointError(
@@ -113,4 +111,4 @@ class PolicyAverage:
         self.count = count
 
 
-__all__ = ["CHECKPOINT_KEY", "PolicyAverage", "check_average_from"]
+__all__ = ["PolicyAverage", "check_average_from"]

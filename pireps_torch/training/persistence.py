@@ -22,6 +22,7 @@ import torch
 
 from pireps_torch.algorithms.base import Algorithm
 from pireps_torch.checkpoint import (
+    AVERAGE_KEY,
     CHECKPOINT_NAME,
     CheckpointError,
     check_finite_number,
@@ -45,7 +46,6 @@ from pireps_torch.distributed import (
 from pireps_torch.logger import flatten_config
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
-from pireps_torch.training.averaging import CHECKPOINT_KEY as AVERAGE_KEY
 from pireps_torch.training.averaging import PolicyAverage
 from pireps_torch.validation import ConfigError
 
