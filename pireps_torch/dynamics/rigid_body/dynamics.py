@@ -21,7 +21,13 @@ from pathlib import Path
 
 import torch
 
-from pireps_torch.validation import ConfigError, check_bool, check_positive_int, resolve_dtype
+from pireps_torch.validation import (
+    ConfigError,
+    check_bool,
+    check_choice,
+    check_positive_int,
+    resolve_dtype,
+)
 
 from .forward import TreeTensors, forward_dynamics, joint_torque, mass_matrix_and_bias
 from .mjcf import load_mjcf
@@ -139,8 +145,7 @@ class RigidBodyDynamics:
         ):
             raise ConfigError(f"dt must be > 0 and finite, got {dt!r}")  # fmt: skip
         check_positive_int("substeps", substeps)
-        if integrator not in INTEGRATORS:
-            raise ConfigError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+        check_choice("integrator", integrator, INTEGRATORS)
         check_bool("compile", compile)
         self.model = load_model(path, gravity=gravity)
         if self.model.num_actuators == 0:
