@@ -11,7 +11,7 @@ import sys
 import pytest
 import torch
 
-from pireps_torch.algorithms.dual import solve_dual
+from pireps_torch.algorithms.dual import objective, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.dynamics import NLinkPendulum, fused, nlink
 from pireps_torch.gaussian import log_density, standard_normal
@@ -245,6 +245,48 @@ def test_batched_dual_equals_one_problem_at_a_time():
         alone = solve_dual(values[t : t + 1], features[t : t + 1], kl_bound=0.9)
         torch.testing.assert_close(batched.weights[t], alone.weights[0], rtol=1e-9, atol=1e-12)
         assert batched.iterations[t] == alone.iterations[0]
+
+
+@pytest.mark.parametrize("num", [objective.TILE_SAMPLES, objective.TILE_SAMPLES + 1, 10_000])
+def test_tiled_gram_equals_the_one_product(num):
+    """Above TILE_SAMPLES samples `moments` sums the Gram matrix in tiles (problems × samples,
+    the last tiles partial): the same matrix as one weighted product, to rounding; up to
+    TILE_SAMPLES it is that product, bit for bit. The buffers it is given are only reused."""
+    g = torch.Generator().manual_seed(num)
+    batch, width = 7, 6  # 7 problems: tiles of problems with a partial last one
+    columns = torch.randn(batch, width, num, generator=g, dtype=torch.float64)
+    z = 3 * torch.randn(batch, num, generator=g, dtype=torch.float64)
+    top, gram = objective.moments(columns, z)
+    weighted = columns * torch.exp(z - z.amax(dim=-1, keepdim=True))[:, None, :]
+    expected = weighted @ columns.transpose(-1, -2)
+    assert torch.equal(top, z.amax(dim=-1))
+    if num <= objective.TILE_SAMPLES:
+        assert torch.equal(gram, expected)
+    else:
+        torch.testing.assert_close(
+            gram, expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max())
+        )
+    shape = objective.tile_shape(batch, width, num)
+    assert shape[0] <= batch and shape[2] == min(num, objective.TILE_SAMPLES)
+    buffered = objective.moments(
+        columns,
+        z,
+        out=torch.full(shape, math.nan, dtype=torch.float64),
+        exp_out=torch.full((batch + 2, num), math.nan, dtype=torch.float64),
+    )
+    assert torch.equal(buffered[0], top) and torch.equal(buffered[1], gram)
+    logits = objective.column_logits(
+        columns[:, :3],
+        torch.ones(batch, 1, dtype=torch.float64),
+        torch.full((batch,), 2.0, dtype=torch.float64),
+    )
+    into = objective.column_logits(
+        columns[:, :3],
+        torch.ones(batch, 1, dtype=torch.float64),
+        torch.full((batch,), 2.0, dtype=torch.float64),
+        torch.full((batch + 1, num), math.nan, dtype=torch.float64),
+    )
+    assert torch.equal(into, logits)
 
 
 @pytest.mark.parametrize("m", [1, 2, 4, 5])

@@ -26,6 +26,7 @@ from pireps_torch.algorithms.dual.objective import (
     objective_from_moments,
     stopping_test,
     temperature,
+    tile_shape,
 )
 from pireps_torch.algorithms.dual.problem import BETA_MAX, Problem
 from pireps_torch.distributed import SampleGroup
@@ -108,9 +109,13 @@ def solve_newton(
     theta = theta_out.clone() if theta0 is None else theta0 * nu[:, None]  # u = ν θ̃
     damping = p.phi.new_full((batch,), 1e-4)
     eye = torch.eye(k + 1, dtype=theta.dtype, device=theta.device)
-    buffer = torch.empty_like(design)
+    # Buffers for the weighted columns, the logits and their exponentials, reused by every
+    # iteration (`moments`).
+    buffer = design.new_empty(tile_shape(*design.shape))
+    logits_buffer, exp_buffer = design.new_empty(2, batch, design.shape[-1])
 
-    top, gram = moments(design, column_logits(design, theta / nu[:, None], nu), group, buffer)
+    z = column_logits(design, theta / nu[:, None], nu, logits_buffer)
+    top, gram = moments(design, z, group, buffer, exp_buffer)
     value = objective_from_moments(top, gram, nu, kl_bound, num)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
     converged = torch.zeros(batch, dtype=torch.bool, device=device)  # done by the stopping test
@@ -174,8 +179,8 @@ def solve_newton(
                 for t in (theta, beta, nu, value, damping, new_theta, new_beta, new_nu, top, gram)
             )
             done, converged, no = done[keep], converged[keep], no[keep]
-        z = column_logits(design, new_theta / new_nu[:, None], new_nu)
-        trial = (new_theta, new_beta, new_nu, *moments(design, z, group, buffer))
+        z = column_logits(design, new_theta / new_nu[:, None], new_nu, logits_buffer)
+        trial = (new_theta, new_beta, new_nu, *moments(design, z, group, buffer, exp_buffer))
     if trial is not None:  # the budget ran out: the last step is taken if it is accepted
         theta, beta, nu, _, _, _ = _accept(
             trial, theta, beta, nu, value, damping, done, kl_bound, num

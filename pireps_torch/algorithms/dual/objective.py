@@ -35,12 +35,19 @@ def logits(
     return z, nu
 
 
-def column_logits(columns: torch.Tensor, theta: torch.Tensor, nu: torch.Tensor) -> torch.Tensor:
+def column_logits(
+    columns: torch.Tensor, theta: torch.Tensor, nu: torch.Tensor, out: torch.Tensor | None = None
+) -> torch.Tensor:
     """`logits` from the design columns [φ, Ā, 1]ᵀ (B, k+2, N) and ν (B,): one vector-matrix
     product per problem, which the Newton solver uses (equal to `logits` up to rounding;
-    with the samples contiguous it is a few times faster than from the rows)."""
+    with the samples contiguous it is a few times faster than from the rows). ``out``, a
+    buffer of at least (B, N) that the caller keeps, takes the result."""
     coef = torch.cat([-theta, (1.0 / nu)[:, None], torch.zeros_like(nu)[:, None]], dim=-1)
-    return (coef[:, None, :] @ columns).squeeze(-2)  # z = Ā/ν − θ̃ᵀφ, (B, N)
+    if out is None:
+        return (coef[:, None, :] @ columns).squeeze(-2)  # z = Ā/ν − θ̃ᵀφ, (B, N)
+    z = out[: coef.shape[0]]
+    torch.bmm(coef[:, None, :], columns, out=z[:, None, :])
+    return z
 
 
 def temperature(inv_scale: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
@@ -48,25 +55,63 @@ def temperature(inv_scale: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
     return inv_scale + beta.exp()
 
 
+# Above this many samples the Gram matrix is summed in tiles of a few problems × TILE_SAMPLES
+# samples, so that the weighted columns of a tile (TILE_VALUES values, 2 MB) are still in
+# cache when the product reads them, instead of being written to memory and streamed back.
+# At N = 80 000 this made `solve_dual` 1.3× faster on one process and 1.4× on each of two
+# (docs/performance.md); up to TILE_SAMPLES (every default run) it is one product, as before.
+TILE_SAMPLES = 4096
+TILE_VALUES = 2**18
+
+
+def tile_shape(batch: int, width: int, num: int) -> tuple[int, int, int]:
+    """The shape (problems, width, samples) of `moments`' buffer for the weighted columns
+    of B = ``batch`` problems of ``num`` samples and ``width`` design columns."""
+    if num <= TILE_SAMPLES:
+        return batch, width, num
+    return min(batch, max(1, TILE_VALUES // (width * TILE_SAMPLES))), width, TILE_SAMPLES
+
+
 def moments(
     columns: torch.Tensor,
     z: torch.Tensor,
     group: SampleGroup = LOCAL,
     out: torch.Tensor | None = None,
+    exp_out: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The max m of the logits z (B, N) and the Gram matrix Σ_i e^(z_i − m) d_i d_iᵀ of the
     design rows d_i, given as columns (B, k+2, N), shape (B, k+2, k+2), both over the
     samples of all processes.
 
     Two reductions through ``group`` (the max, then one sum of the Gram matrix's upper
-    triangle, (k+2)(k+3)/2 numbers per problem; the matrix is symmetric). ``out`` is a
-    buffer for the weighted columns that the caller keeps across iterations (at N = 1e5 a
-    fresh (B, k+2, N) tensor per iteration costs more in page faults than the arithmetic).
+    triangle, (k+2)(k+3)/2 numbers per problem; the matrix is symmetric). ``out`` and
+    ``exp_out`` are buffers that the caller keeps across iterations, for the weighted
+    columns (at least `tile_shape`) and for e^(z − m) (at least (B, N)): at large N a fresh
+    tensor per iteration costs more in page faults than the arithmetic (the allocator
+    returns large blocks to the system when they are freed).
     """
+    batch, width, num = columns.shape
     top = group.max(_amax(z))
-    e = torch.exp(z - top[:, None])
-    scaled = torch.mul(columns, e[:, None, :], out=None if out is None else out[: z.shape[0]])
-    gram = scaled @ columns.transpose(-1, -2)
+    if exp_out is None:
+        e = torch.exp(z - top[:, None])
+    else:
+        e = torch.sub(z, top[:, None], out=exp_out[:batch]).exp_()
+    problems, _, samples = tile_shape(batch, width, num)
+    if out is None:
+        out = columns.new_empty(problems, width, samples)
+    if num <= TILE_SAMPLES:
+        gram = torch.mul(columns, e[:, None, :], out=out[:batch]) @ columns.transpose(-1, -2)
+    else:
+        gram = columns.new_zeros(batch, width, width)
+        for first in range(0, batch, problems):
+            rows = slice(first, min(first + problems, batch))
+            for start in range(0, num, samples):
+                cols = slice(start, min(start + samples, num))
+                tile = columns[rows, :, cols]
+                scaled = torch.mul(
+                    tile, e[rows, None, cols], out=out[: tile.shape[0], :, : tile.shape[-1]]
+                )
+                gram[rows].baddbmm_(scaled, tile.transpose(-1, -2))
     if group.size > 1:
         gram = sum_symmetric(gram, group)
     return top, gram
