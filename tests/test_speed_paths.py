@@ -11,7 +11,7 @@ import sys
 import pytest
 import torch
 
-from pireps_torch.algorithms.dual import objective, solve_dual
+from pireps_torch.algorithms.dual import Workspace, blocks, objective, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.dynamics import NLinkPendulum, fused, nlink
 from pireps_torch.gaussian import log_density, standard_normal
@@ -287,6 +287,39 @@ def test_tiled_gram_equals_the_one_product(num):
         torch.full((batch + 1, num), math.nan, dtype=torch.float64),
     )
     assert torch.equal(into, logits)
+
+
+def test_a_kept_workspace_reuses_its_memory_and_changes_no_result():
+    """`solve_dual` with a workspace kept across calls (as PIREPS keeps one) gives the
+    weights of a call without one (bit for bit; in blocks, to rounding); the buffers are reused
+    for requests that fit and replaced by larger ones for those that do not."""
+    space = Workspace()
+    like = torch.zeros(1, dtype=torch.float64)
+    first = space.empty("rows", (3, 4), like)
+    again = space.empty("rows", (2, 5), like)
+    assert again.data_ptr() == first.data_ptr() and again.is_contiguous()
+    larger = space.empty("rows", (5, 5), like)
+    assert (
+        larger.shape == (5, 5) and space.empty("rows", (4, 6), like).data_ptr() == larger.data_ptr()
+    )
+    assert space.empty("rows", (2,), torch.zeros(1, dtype=torch.float32)).dtype == torch.float32
+
+    g = torch.Generator().manual_seed(5)
+    values = torch.randn(6, 900, generator=g, dtype=torch.float64)
+    features = torch.randn(6, 900, 3, generator=g, dtype=torch.float64)
+    values += 2 * features[..., 0] - features[..., 1] ** 2
+    plain = solve_dual(values, features, kl_bound=0.5)
+    kept = Workspace()
+    for _ in range(2):  # the second call reuses the first one's buffers
+        again = solve_dual(values, features, kl_bound=0.5, workspace=kept)
+        assert torch.equal(again.weights, plain.weights)
+    saved = blocks.GROUP_ELEMENTS
+    blocks.GROUP_ELEMENTS = 2 * 900  # blocks of 2 problems, one workspace for all
+    try:
+        in_blocks = solve_dual(values, features, kl_bound=0.5, workspace=kept)
+    finally:
+        blocks.GROUP_ELEMENTS = saved
+    torch.testing.assert_close(in_blocks.weights, plain.weights, rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.parametrize("m", [1, 2, 4, 5])

@@ -60,8 +60,10 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
   parallel efficiency against 1 thread (t₁ / (P · t_P)), the dual's identities at P = 2, the
   largest relative difference of the updated policies, and the all-reduces of one iteration
   (calls, bytes, per Newton iteration of the dual). Each configuration runs in fresh
-  processes, one after the other, each timing its second iteration (the first, at N = 800,
-  warms up); about 2 minutes on 2 cores.
+  processes, each timing its second iteration (the first, at N = 800, warms up), in
+  ``--distributed-repeats`` rounds (default 3) in which the three configurations take turns;
+  the tables give the medians of the rounds, which a shared machine needs (one round's
+  efficiency moved between 63% and 85% for the same code); about 1 minute a round on 2 cores.
 
 mujoco and scipy are needed only for the reference rows (``pip install -e '.[bench]'``);
 without them those rows say so. Timings are medians of ``--repeats`` runs after a warm-up.
@@ -110,6 +112,12 @@ def _preparse() -> argparse.Namespace:
     )
     parser.add_argument(
         "--distributed-samples", type=int, default=80_000, help="N of the distributed rows"
+    )
+    parser.add_argument(
+        "--distributed-repeats",
+        type=int,
+        default=3,
+        help="rounds of the distributed rows (the configurations alternate; medians reported)",
     )
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)  # one scaling point
     parser.add_argument(
@@ -1637,14 +1645,31 @@ def _distributed_point(num: int, processes: int, threads: int) -> dict | None:
     return json.loads(outputs[0][0].decode().strip().splitlines()[-1])
 
 
-def bench_distributed(num: int) -> None:
+def _median_point(runs: list[dict | None]) -> dict | None:
+    """The median of each timed phase over the runs of one configuration (the other
+    entries from the run with the median total), or None if any run failed."""
+    if not runs or any(run is None for run in runs):
+        return None
+    phases = ("rollout", "dual", "fit", "total")
+    point = dict(sorted(runs, key=lambda run: run["total"])[len(runs) // 2])
+    point.update({k: statistics.median(run[k] for run in runs) for k in phases})
+    point["totals"] = [run["total"] for run in runs]
+    return point
+
+
+def bench_distributed(num: int, repeats: int = 1) -> None:
     print(
         f"## Data-parallel processes against threads: one iteration, double link, N = {num} "
-        "(seconds; the same 2 sample shards in every row)\n"
+        f"(seconds, the median of {repeats} rounds in which the configurations alternate; "
+        "the same 2 sample shards in every row)\n"
     )
     configs = [("P = 2 processes × 1 thread", 2, 1), ("1 process × 2 threads", 1, 2)]
     configs.append(("1 process × 1 thread", 1, 1))
-    points = {name: _distributed_point(num, p, t) for name, p, t in configs}
+    runs: dict[str, list[dict | None]] = {name: [] for name, _, _ in configs}
+    for _ in range(max(1, repeats)):
+        for name, p, t in configs:
+            runs[name].append(_distributed_point(num, p, t))
+    points = {name: _median_point(point_runs) for name, point_runs in runs.items()}
     two, threaded, single = (points[name] for name, _, _ in configs)
     rows = []
     for name, point in points.items():
@@ -1659,6 +1684,12 @@ def bench_distributed(num: int) -> None:
     _table(["configuration", "rollout", "dual", "fit", "total", "\\|KL−ε\\| / feature error"], rows)
     if two is None or threaded is None or single is None:
         return
+    print(
+        "totals of the rounds: "
+        + "; ".join(
+            f"{name}: {', '.join(f'{t:.2f}' for t in points[name]['totals'])}" for name in points
+        )
+    )
     diff = max(
         float(torch.tensor(a).sub(torch.tensor(b)).abs().max() / torch.tensor(b).abs().max())
         for key in single["policy"]
@@ -1742,7 +1773,7 @@ def main() -> None:
     if "crossover" in sections and not ARGS.quick:
         bench_crossover([int(s) for s in ARGS.crossover_samples.split(",")])
     if "distributed" in sections:
-        bench_distributed(ARGS.distributed_samples)
+        bench_distributed(ARGS.distributed_samples, ARGS.distributed_repeats)
     print(f"suite: {time.perf_counter() - start:.0f} s; {_machine()}")
 
 

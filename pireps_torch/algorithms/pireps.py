@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from pireps_torch.algorithms.base import AlgorithmDefaults
-from pireps_torch.algorithms.dual import SOLVERS, DualSolution, solve_dual
+from pireps_torch.algorithms.dual import SOLVERS, DualSolution, Workspace, solve_dual
 from pireps_torch.algorithms.features import quadratic_features, state_features
 from pireps_torch.algorithms.values import path_values
 from pireps_torch.distributed import (
@@ -132,6 +132,9 @@ class PIREPS(AlgorithmDefaults):
         self.dual_tolerance, self.dual_check_tolerance = dual_tolerance, dual_check_tolerance
         self.entropy_loss_bound = None if entropy_loss_bound is None else float(entropy_loss_bound)
         self.time_pooling, self.pool_covariance = int(time_pooling), pool_covariance
+        # The dual's largest arrays, kept from one iteration to the next (same sizes each
+        # time): at large N fresh ones cost a page fault per 4 KiB (docs/performance.md).
+        self._dual_workspace = Workspace()
 
     def init_state(self) -> PIREPSState:
         return PIREPSState()
@@ -181,6 +184,7 @@ class PIREPS(AlgorithmDefaults):
             tolerance=self.dual_tolerance,
             check_tolerance=self.dual_check_tolerance,
             overwrite_features=True,  # our own copy
+            workspace=self._dual_workspace,
         )
         weights = solution.weights.expand(trajectories.horizon, -1)
         fallbacks = int(solution.fallback.sum())

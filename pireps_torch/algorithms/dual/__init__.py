@@ -22,6 +22,6 @@ The modules:
 """
 
 from pireps_torch.algorithms.dual.blocks import SOLVERS, solve_dual
-from pireps_torch.algorithms.dual.problem import DualSolution
+from pireps_torch.algorithms.dual.problem import DualSolution, Workspace
 
-__all__ = ["SOLVERS", "DualSolution", "solve_dual"]
+__all__ = ["SOLVERS", "DualSolution", "Workspace", "solve_dual"]

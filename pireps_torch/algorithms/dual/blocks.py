@@ -16,6 +16,7 @@ from pireps_torch.algorithms.dual.problem import (
     DualSolution,
     Problem,
     Shares,
+    Workspace,
     prepare,
     validate,
 )
@@ -64,6 +65,7 @@ def solve_dual(
     check_tolerance: float = 1e-6,
     overwrite_features: bool = False,
     group: SampleGroup = LOCAL,
+    workspace: Workspace | None = None,
 ) -> DualSolution:
     """Solve B independent PI-REPS duals and return their weights (docs/algorithm.md §2 step 4).
 
@@ -88,6 +90,10 @@ def solve_dual(
             of the largest input, 0.8 GB at 70 × 10⁵ × 14; the result is the same.
         group: the processes that share the samples (`pireps_torch.distributed`); every
             process must call solve_dual with the same B, d and arguments.
+        workspace: memory for the largest arrays of the solve (`problem.Workspace`), kept
+            by a caller that solves problems of the same size again (PI-REPS keeps one
+            across iterations), so that they are not paged in afresh every time. None: a
+            workspace for this call, shared by its blocks and freed when it returns.
 
     Returns:
         A `DualSolution` (all float64): weights (B, N_r), this process's slice of the
@@ -117,6 +123,7 @@ def solve_dual(
     # budget is PARALLEL_GROUP_ELEMENTS per process: one block up to 70 × 60 000 a share.
     budget = GROUP_ELEMENTS if group.size == 1 else PARALLEL_GROUP_ELEMENTS
     size = max(1, budget // max(shares.largest, 1))
+    workspace = Workspace() if workspace is None else workspace  # reused from block to block
     blocks = [
         _solve_block(
             values[i : i + size],
@@ -129,6 +136,7 @@ def solve_dual(
             overwrite_features,
             group,
             shares,
+            workspace,
         )
         for i in range(0, batch, size)
     ]
@@ -155,11 +163,13 @@ def _solve_block(
     overwrite: bool,
     group: SampleGroup = LOCAL,
     shares: Shares | None = None,
+    workspace: Workspace | None = None,
 ) -> DualSolution:
-    """`solve_dual` for one block of problems, from checked inputs, without logging."""
+    """`solve_dual` for one block of problems, from checked inputs, without logging; its
+    largest arrays in ``workspace`` (`problem.Workspace`) when one is given."""
     shares = shares or Shares(values.shape[-1], 0, values.shape[-1])
     num = shares.num_samples if group.size > 1 else None
-    p = prepare(values, features, kl_bound, overwrite, group, num)
+    p = prepare(values, features, kl_bound, overwrite, group, num, workspace)
     batch = p.abar.shape[0]
     # Start every problem at β = 0: a temperature of one std of the residual values, where
     # the weights are smooth and the Hessian well conditioned. (Warm starts from the last
@@ -173,7 +183,7 @@ def _solve_block(
         theta, iterations = zeros, torch.zeros(batch, dtype=torch.long, device=zeros.device)
     elif solver == "newton":
         theta, beta, iterations = _solve_warm_started(
-            p, beta0, max_iterations, tolerance, shares.offset
+            p, beta0, max_iterations, tolerance, shares.offset, workspace
         )
     else:
         theta, beta, iterations = solve_lbfgs(p, beta0, max_iterations, tolerance)
@@ -206,7 +216,12 @@ def _solve_block(
 
 
 def _solve_warm_started(
-    p: Problem, beta0: torch.Tensor, max_iterations: int, tolerance: float, offset: int = 0
+    p: Problem,
+    beta0: torch.Tensor,
+    max_iterations: int,
+    tolerance: float,
+    offset: int = 0,
+    workspace: Workspace | None = None,
 ):
     """Newton on one block of problems (`solve_dual` passes about GROUP_ELEMENTS values at
     a time, so an iteration's (problems × N) temporaries stay in cache at large N).
@@ -218,17 +233,21 @@ def _solve_warm_started(
     """
     num = p.count
     if num < SUBSAMPLE_FROM:
-        theta, beta, count, _ = solve_newton(p, beta0, max_iterations, tolerance)
+        theta, beta, count, _ = solve_newton(
+            p, beta0, max_iterations, tolerance, workspace=workspace
+        )
         return theta, beta, count
     stride = num // SUBSAMPLE
     first = -offset % stride  # the first multiple of the stride in this process's share
     subset = torch.arange(first, p.abar.shape[1], stride, device=p.abar.device)
     sub = p.samples(subset, -(-num // stride) if p.group.size > 1 else None)
-    theta0, start, _, _ = solve_newton(sub, beta0, max_iterations, tolerance)
-    theta, beta, count, ok = solve_newton(p, start, max_iterations, tolerance, theta0)
+    theta0, start, _, _ = solve_newton(sub, beta0, max_iterations, tolerance, workspace=workspace)
+    theta, beta, count, ok = solve_newton(p, start, max_iterations, tolerance, theta0, workspace)
     if not ok.all():  # rare: solve those again from the cold start
         redo = (~ok).nonzero().squeeze(-1)
-        t2, b2, c2, _ = solve_newton(p.select(redo), beta0[redo], max_iterations, tolerance)
+        t2, b2, c2, _ = solve_newton(
+            p.select(redo), beta0[redo], max_iterations, tolerance, workspace=workspace
+        )
         theta, beta = theta.index_put((redo,), t2), beta.index_put((redo,), b2)
         count = count.index_put((redo,), count[redo] + c2)
     return theta, beta, count

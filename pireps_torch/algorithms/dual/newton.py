@@ -28,7 +28,7 @@ from pireps_torch.algorithms.dual.objective import (
     temperature,
     tile_shape,
 )
-from pireps_torch.algorithms.dual.problem import BETA_MAX, Problem
+from pireps_torch.algorithms.dual.problem import BETA_MAX, Problem, Workspace, empty
 from pireps_torch.distributed import SampleGroup
 
 # The largest change of the log-temperature β in one Newton step (a factor e^0.5 in η): far
@@ -74,6 +74,7 @@ def solve_newton(
     max_iterations: int,
     tol: float,
     theta0: torch.Tensor | None = None,
+    workspace: Workspace | None = None,
 ):
     """Levenberg–Marquardt damped Newton, each problem with its own damping and stopping test.
 
@@ -85,6 +86,9 @@ def solve_newton(
     processes it makes three collective calls: the max of the logits (B numbers), the sum
     of the Gram matrices ((k+2)(k+3)/2 per problem) and the broadcast of the replicated
     state (2k + 9 per problem), for the B problems not yet finished.
+
+    Its largest arrays (the design's column copy, the logits and their exponentials) are
+    taken from ``workspace`` when one is given (`problem.Workspace`).
 
     Returns:
         θ̃ (B, k), β (B,), the iterations per problem (B,) and whether each problem met
@@ -101,7 +105,9 @@ def solve_newton(
     # The design rows [φ, Ā, 1] as columns (B, k+2, N), our own copy: the logits and the
     # weighted Gram matrix run several times faster with the samples contiguous, and the
     # compaction can move rows in place.
-    design = p.augmented().transpose(-1, -2).contiguous()
+    rows = p.augmented()
+    design = empty(workspace, "columns", (batch, rows.shape[-1], rows.shape[-2]), rows)
+    design.copy_(rows.transpose(-1, -2))
     beta_min, inv_scale = p.beta_min, 1.0 / p.scale
     beta = beta0.clone()
     nu = temperature(inv_scale, beta)
@@ -112,7 +118,7 @@ def solve_newton(
     # Buffers for the weighted columns, the logits and their exponentials, reused by every
     # iteration (`moments`).
     buffer = design.new_empty(tile_shape(*design.shape))
-    logits_buffer, exp_buffer = design.new_empty(2, batch, design.shape[-1])
+    logits_buffer, exp_buffer = empty(workspace, "logits", (2, batch, design.shape[-1]), design)
 
     z = column_logits(design, theta / nu[:, None], nu, logits_buffer)
     top, gram = moments(design, z, group, buffer, exp_buffer)

@@ -122,6 +122,45 @@ class Problem:
         )
 
 
+class Workspace:
+    """Memory for the largest arrays of a dual solve (the design rows, their column copy,
+    the logits), reused by the blocks of one `solve_dual` call and, when the caller keeps
+    the workspace, by later calls: at large N a fresh array above glibc's mmap threshold
+    (32 MiB) costs a page fault per 4 KiB on its first touch (docs/performance.md). The
+    buffers grow to the largest request and live as long as the workspace.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def empty(self, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        """An uninitialised contiguous tensor of ``shape`` with the dtype and device of
+        ``like``, in the buffer ``name`` (replaced by a larger one when it is too small).
+        A later request of the same name reuses the memory: the caller must be done with
+        the earlier view."""
+        numel = math.prod(shape)
+        buffer = self._buffers.get(name)
+        if (
+            buffer is None
+            or buffer.numel() < numel
+            or buffer.dtype != like.dtype
+            or buffer.device != like.device
+        ):
+            self._buffers.pop(name, None)  # free the old one before allocating the new
+            buffer = like.new_empty(numel)
+            self._buffers[name] = buffer
+        return buffer[:numel].view(shape)
+
+
+def empty(
+    workspace: Workspace | None, name: str, shape: tuple[int, ...], like: torch.Tensor
+) -> torch.Tensor:
+    """`Workspace.empty`, or a fresh tensor without a workspace."""
+    if workspace is None:
+        return like.new_empty(shape)
+    return workspace.empty(name, shape, like)
+
+
 @dataclass(frozen=True)
 class Shares:
     """How the samples of a batch are split among the processes of a group.
@@ -231,12 +270,14 @@ def prepare(
     overwrite: bool = False,
     group: SampleGroup = LOCAL,
     num_samples: int | None = None,
+    workspace: Workspace | None = None,
 ) -> Problem:
     """The scale-free problems of checked float64 inputs (`validate`).
 
     Every sum and max over the samples goes through ``group`` (the inputs are this
     process's share of ``num_samples`` samples; None: all of them), so each process gets
-    its share of the problems of all N samples (docs/algorithm.md §2 step 4).
+    its share of the problems of all N samples (docs/algorithm.md §2 step 4). The design
+    rows are written into ``workspace``'s buffer "rows" when one is given.
     """
     batch, n = values.shape
     num = n if num_samples is None else num_samples
@@ -248,7 +289,7 @@ def prepare(
     # The design rows [φ, Ā, 1] are filled in place: φ straight from the whitening product
     # (at N = 1e5 a separate φ and a concatenation cost 0.8 GB and a pass more).
     k = centred.shape[-1]
-    design = centred.new_empty(batch, n, k + 2)
+    design = empty(workspace, "rows", (batch, n, k + 2), centred)
     phi = whiten(centred, cov, feature_std, out=design[..., :k], group=group)
 
     # With centred features (φ̂ = 0) the dual for A and for A − cᵀφ have the same weights
