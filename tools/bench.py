@@ -60,7 +60,7 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
   parallel efficiency against 1 thread (t₁ / (P · t_P)), the dual's identities at P = 2, the
   largest relative difference of the updated policies, and the all-reduces of one iteration
   (calls, bytes, per Newton iteration of the dual). Each configuration runs in fresh
-  processes, each timing its second iteration (the first, at N = 800, warms up), in
+  processes, each timing its second iteration (the first, of the same size, warms up), in
   ``--distributed-repeats`` rounds (default 3) in which the three configurations take turns;
   the tables give the medians of the rounds, which a shared machine needs (one round's
   efficiency moved between 63% and 85% for the same code); about 1 minute a round on 2 cores.
@@ -1566,7 +1566,7 @@ class _CountingGroup:
 
 def _distributed_child(spec: str) -> None:
     """One process of a ``distributed`` row (RANK, WORLD_SIZE, MASTER_* in the environment):
-    one warm-up iteration at N = 800, then one timed at N; process 0 prints the JSON line."""
+    one warm-up iteration at N, then one timed at N; process 0 prints the JSON line."""
     import torch.distributed as dist
 
     from pireps_torch.distributed import LOCAL, ProcessGroup, shard_generators, sharded_rollout
@@ -1583,7 +1583,9 @@ def _distributed_child(spec: str) -> None:
     state = algorithm.init_state()
     gens = shard_generators(0, 2, group)  # the same 2 shards (samples) in every configuration
     extra = {} if world == 1 else {"group": group}
-    warm = sharded_rollout(task, policy, 800, generators=gens, group=group)
+    # The warm-up iteration has the timed one's size: the timed iteration is then a run's
+    # steady state (its memory mapped, the dual's workspace held; docs/performance.md).
+    warm = sharded_rollout(task, policy, int(num), generators=gens, group=group)
     state, _ = algorithm.update(task, policy, warm, state, **extra)
     if world > 1:
         dist.barrier()
