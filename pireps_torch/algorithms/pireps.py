@@ -132,8 +132,9 @@ class PIREPS(AlgorithmDefaults):
         self.dual_tolerance, self.dual_check_tolerance = dual_tolerance, dual_check_tolerance
         self.entropy_loss_bound = None if entropy_loss_bound is None else float(entropy_loss_bound)
         self.time_pooling, self.pool_covariance = int(time_pooling), pool_covariance
-        # The dual's largest arrays, kept from one iteration to the next (same sizes each
-        # time): at large N fresh ones cost a page fault per 4 KiB (docs/performance.md).
+        # The dual's largest arrays, kept from one iteration to the next (the buffers grow to
+        # the largest N asked for): fresh ones cost a page fault per 4 KiB at large N
+        # (docs/performance.md, "The dual at large N").
         self._dual_workspace = Workspace()
 
     def init_state(self) -> PIREPSState:

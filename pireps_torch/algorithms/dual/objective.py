@@ -58,8 +58,9 @@ def temperature(inv_scale: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
 # Above this many samples the Gram matrix is summed in tiles of a few problems × TILE_SAMPLES
 # samples, so that the weighted columns of a tile (TILE_VALUES values, 2 MB) are still in
 # cache when the product reads them, instead of being written to memory and streamed back.
-# At N = 80 000 this made `solve_dual` 1.3× faster on one process and 1.4× on each of two
-# (docs/performance.md); up to TILE_SAMPLES (every default run) it is one product, as before.
+# With the workspace (`problem.Workspace`) this made `solve_dual` at N = 80 000 1.41× faster
+# on one process and 1.50× on each of two (docs/performance.md, "The dual at large N"); up to
+# TILE_SAMPLES (every default run) it is one product, as before.
 TILE_SAMPLES = 4096
 TILE_VALUES = 2**18
 
