@@ -636,11 +636,20 @@ def ilqr_policy(
             states, controls = load_trajectory(initial_trajectory)
             _CACHE[key] = solver.solve(solved, initial_controls=controls, initial_states=states)
     solution = _CACHE[key]
-    if feedback:
-        policy.initialise(offset=solution.offset, gain=solution.gain)
-    else:
-        policy.initialise(offset=solution.controls, gain=torch.zeros_like(solution.gain))
+    _initialise_law(policy, solution.offset, solution.gain, solution.controls)
     return policy
+
+
+def _initialise_law(
+    policy: LinearGaussianPolicy, offset: torch.Tensor, gain: torch.Tensor, controls: torch.Tensor
+) -> None:
+    """Set ``policy``'s mean to the first T steps of the law u_t = k_t + K_t x, or, for a
+    policy with ``feedback=False``, to the law's nominal controls ū_t (K_t ≡ 0)."""
+    horizon = policy.offset.shape[0]
+    if policy.feedback:
+        policy.initialise(offset=offset[:horizon], gain=gain[:horizon])
+    else:
+        policy.initialise(offset=controls[:horizon], gain=torch.zeros_like(gain[:horizon]))
 
 
 def tracking_law(
@@ -750,8 +759,5 @@ def tracking_policy(
         dtype=dtype,
         device=device,
     )
-    if feedback:
-        policy.initialise(offset=offset[:horizon], gain=gain[:horizon])
-    else:
-        policy.initialise(offset=controls[:horizon], gain=torch.zeros_like(gain[:horizon]))
+    _initialise_law(policy, offset, gain, controls)
     return policy
