@@ -41,6 +41,15 @@ def compose_config(*overrides: str, hydra: bool = False):
         return compose(config_name="config", overrides=list(overrides), return_hydra_config=hydra)
 
 
+def energy_acrobot():
+    """conf/task/acrobot.yaml (one MuJoCo thread) scored by its energy against the upright
+    pose's (energy_target at both joints 0, weight 1)."""
+    from pireps_torch.cli import build
+
+    overrides = ("task.energy_target={shoulder: 0.0, elbow: 0.0}", "task.energy_weight=1.0")
+    return build(compose_config("task=acrobot", "task.nthread=1", *overrides))["task"]
+
+
 def interrupt_then_resume(cfg, run_dir, *, after: int) -> tuple[dict, dict]:
     """Run ``cfg`` in ``run_dir``, stop it with Ctrl-C after iteration ``after``, run it again
     in place (resume=auto: from its last checkpoint).

@@ -11,7 +11,7 @@ import torch
 pytest.importorskip("mujoco")
 pytest.importorskip("dm_control")
 
-from helpers import compose_config
+from helpers import compose_config, energy_acrobot
 
 from pireps_torch.cli import build
 
@@ -64,14 +64,7 @@ def test_the_energy_gap_from_hanging_to_upright_is_m_g_times_the_rise_of_the_cen
     # two 1 kg links of 1 m on a shoulder 2 m up: centres at 2.5 and 3.5 m upright, 1.5 and
     # 0.5 m hanging, so E*(upright) = 6 g and the gap the swing-up must pump is 4 g (39.24 J)
     g = 9.81
-    upright = build(
-        compose_config(
-            "task=acrobot",
-            "task.nthread=1",
-            "task.energy_target={shoulder: 0.0, elbow: 0.0}",
-            "task.energy_weight=1.0",
-        )
-    )["task"]
+    upright = energy_acrobot()
     assert upright.energy_target == pytest.approx(6 * g, rel=1e-12)
     hanging = upright._kinematics.evaluate(_state(math.pi, 0.0))[1]
     assert float(hanging) == pytest.approx(2 * g, rel=1e-12)

@@ -11,7 +11,7 @@ import torch
 pytest.importorskip("mujoco")
 pytest.importorskip("dm_control")
 
-from helpers import compose_config
+from helpers import compose_config, energy_acrobot
 
 from pireps_torch.algorithms.ilqr import ILQR, linearise_dynamics, quadratise_reward
 from pireps_torch.cli import build
@@ -116,13 +116,6 @@ def test_ilqr_runs_on_the_stand_in_and_keeps_the_box(task, stand_in):
 def test_what_it_cannot_model_is_refused(task):
     with pytest.raises(ConfigError, match="must be a RobotTask"):
         TorchNativeRobotTask(task=object())
-    energy = build(
-        compose_config(
-            "task=acrobot",
-            "task.nthread=1",
-            "task.energy_target={shoulder: 0.0, elbow: 0.0}",
-            "task.energy_weight=1.0",
-        )
-    )["task"]
+    energy = energy_acrobot()
     with pytest.raises(ConfigError, match="energy"):
         TorchNativeRobotTask(task=energy)
