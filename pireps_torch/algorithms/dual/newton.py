@@ -87,8 +87,9 @@ def solve_newton(
     of the Gram matrices ((k+2)(k+3)/2 per problem) and the broadcast of the replicated
     state (2k + 9 per problem), for the B problems not yet finished.
 
-    Its largest arrays (the design's column copy, the logits and their exponentials) are
-    taken from ``workspace`` when one is given (`problem.Workspace`).
+    Its largest arrays (the design's column copy, the weighted columns of `moments`, the
+    logits and their exponentials) are taken from ``workspace`` when one is given
+    (`problem.Workspace`).
 
     Returns:
         θ̃ (B, k), β (B,), the iterations per problem (B,) and whether each problem met
@@ -117,7 +118,7 @@ def solve_newton(
     eye = torch.eye(k + 1, dtype=theta.dtype, device=theta.device)
     # Buffers for the weighted columns, the logits and their exponentials, reused by every
     # iteration (`moments`).
-    buffer = design.new_empty(tile_shape(*design.shape))
+    buffer = empty(workspace, "weighted", tile_shape(*design.shape), design)
     logits_buffer, exp_buffer = empty(workspace, "logits", (2, batch, design.shape[-1]), design)
 
     z = column_logits(design, theta / nu[:, None], nu, logits_buffer)

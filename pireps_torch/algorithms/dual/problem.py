@@ -124,7 +124,7 @@ class Problem:
 
 class Workspace:
     """Memory for the largest arrays of a dual solve (the design rows, their column copy,
-    the logits), reused by the blocks of one `solve_dual` call and, when the caller keeps
+    the weighted columns of the Gram product, the logits), reused by the blocks of one `solve_dual` call and, when the caller keeps
     the workspace, by later calls: at large N a fresh array above glibc's mmap threshold
     (32 MiB) costs a page fault per 4 KiB on its first touch (docs/performance.md). The
     buffers grow to the largest request and live as long as the workspace.
