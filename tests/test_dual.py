@@ -8,7 +8,7 @@ from fractions import Fraction
 import pytest
 import torch
 
-from pireps_torch.algorithms.dual import blocks, problem, solve_dual
+from pireps_torch.algorithms.dual import blocks, newton, problem, solve_dual
 from pireps_torch.algorithms.dual import objective as dual_objective
 from pireps_torch.algorithms.features import quadratic_features, state_features
 
@@ -286,6 +286,51 @@ def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypat
     torch.testing.assert_close(warm.weights, cold.weights, rtol=1e-5, atol=1e-12)
     torch.testing.assert_close(warm.eta, cold.eta, rtol=1e-5, atol=0)
     assert int(warm.iterations.max()) <= 4
+
+
+def test_a_rejected_step_is_followed_by_the_point_halfway_to_it():
+    # Problem 0 rejected its trial, 1 accepted it, 2 rejected it but is done: only 0 goes
+    # back along its step; the others take the fresh step.
+    accept = torch.tensor([False, True, False])
+    done = torch.tensor([False, False, True])
+    theta, beta = torch.zeros(3, 2, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    trial = (
+        torch.full((3, 2), 2.0, dtype=torch.float64),
+        torch.full((3,), -1.0, dtype=torch.float64),
+    )
+    fresh_theta, fresh_beta = (
+        torch.full((3, 2), 7.0, dtype=torch.float64),
+        torch.full((3,), 3.0, dtype=torch.float64),
+    )
+    got_theta, got_beta = newton._backtrack(
+        accept, done, trial, theta, beta, fresh_theta, fresh_beta
+    )
+    assert newton.BACKTRACK == 0.5
+    assert got_theta.tolist() == [[1.0, 1.0], [7.0, 7.0], [7.0, 7.0]]
+    assert got_beta.tolist() == [-0.5, 3.0, 3.0]
+    # nothing rejected: the fresh step, as it is
+    everything = torch.ones(3, dtype=torch.bool)
+    same = newton._backtrack(everything, done, trial, theta, beta, fresh_theta, fresh_beta)
+    assert same[0] is fresh_theta and same[1] is fresh_beta
+
+
+def test_backtracking_reaches_the_damped_solvers_optimum_in_fewer_iterations(monkeypatch):
+    # Cauchy-tailed values put the weight on a few samples, where full Newton steps are
+    # rejected: going halfway back along a rejected step reaches the same optimum as
+    # raising the damping alone, in fewer iterations on these problems.
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(8, 800, 4, generator=g, dtype=torch.float64)
+    u = torch.rand(8, 800, generator=g, dtype=torch.float64)
+    values = -(x**2).sum(-1) + torch.tan(math.pi * (u - 0.5))
+    features = quadratic_features(x)
+    halved = solve_dual(values, features, kl_bound=EPS)
+    monkeypatch.setattr(newton, "_backtrack", lambda *args: args[-2:])  # the fresh step
+    damped = solve_dual(values, features, kl_bound=EPS)
+    for sol in (halved, damped):
+        _assert_identities(sol, tol=1e-7)
+    torch.testing.assert_close(halved.weights, damped.weights, rtol=0, atol=1e-8)
+    torch.testing.assert_close(halved.eta, damped.eta, rtol=1e-7, atol=0)
+    assert int(halved.iterations.sum()) < int(damped.iterations.sum())
 
 
 def test_overwrite_features_centres_in_place_and_changes_nothing_else():

@@ -38,6 +38,12 @@ from pireps_torch.distributed import SampleGroup
 # 18.8 / 101 without a limit in (θ̃, β); 0.25 and 1 take more.
 MAX_BETA_STEP = 0.5
 
+# The fraction of a rejected step that the next trial takes (`_backtrack`). Measured on the
+# 60 solves (70 step duals each) of a seeded 60-iteration default run: 15.8 batch
+# iterations per solve against 19.7 with the damping alone, 7 problems of 4200 needing 20
+# or more iterations against 76, and 20% less time per solve; 0.3 and 0.7 took more.
+BACKTRACK = 0.5
+
 
 def _drop_rows(t: torch.Tensor, keep: torch.Tensor, in_place: bool) -> torch.Tensor:
     """t[keep] for an increasing index ``keep``; in place, by moving the kept rows forward.
@@ -148,6 +154,8 @@ def solve_newton(
             trial = None
             break
         new_theta, new_beta = _step(grad, hess, theta, beta, beta_min, damping, nu, eye, k)
+        if trial is not None:
+            new_theta, new_beta = _backtrack(accept, done, trial, theta, beta, new_theta, new_beta)
         new_nu = temperature(inv_scale, new_beta)
         if parallel:  # process 0's state and decisions everywhere
             (
@@ -211,6 +219,26 @@ def _accept(trial, theta, beta, nu, value, damping, done, kl_bound: float, num: 
     value = torch.where(accept, new_value, value)
     damping = torch.where(accept, (damping / 3).clamp_min(1e-12), damping * 5)
     return theta, beta, nu, value, damping, accept
+
+
+def _backtrack(accept, done, trial, theta, beta, new_theta, new_beta):
+    """The next trial points: halfway back along the rejected step where the last trial was
+    rejected (the problems not done), else the fresh damped Newton step.
+
+    A rejected step is far from the quadratic model (weights that change exponentially
+    with β); halving it keeps its direction, where a fresh step from a raised damping
+    alone took several rejections in a row to become short enough, each costing an
+    iteration. The raised damping still applies to the problem's next fresh step.
+    """
+    back = ~accept & ~done
+    if not bool(back.any()):  # the usual case: every trial was accepted
+        return new_theta, new_beta
+    theta_back = theta + BACKTRACK * (trial[0] - theta)
+    beta_back = beta + BACKTRACK * (trial[1] - beta)  # inside [β_min, BETA_MAX], as both ends
+    return (
+        torch.where(back[:, None], theta_back, new_theta),
+        torch.where(back, beta_back, new_beta),
+    )
 
 
 def _select(accept, trial, top, gram):
