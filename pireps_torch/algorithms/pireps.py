@@ -15,13 +15,12 @@ import torch
 
 from pireps_torch.algorithms.base import AlgorithmDefaults
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, Workspace, solve_dual
-from pireps_torch.algorithms.features import quadratic_features, state_features
+from pireps_torch.algorithms.features import quadratic_features
 from pireps_torch.algorithms.values import path_values
 from pireps_torch.distributed import (
     LOCAL,
     SampleGroup,
     broadcast_module_state,
-    sample_offset,
 )
 from pireps_torch.gaussian import entropy_projection, gaussian_entropy, weighted_scatter
 from pireps_torch.policies.base import (
@@ -174,7 +173,11 @@ class PIREPS(AlgorithmDefaults):
         states = trajectories.states[:-1].to(torch.float64)  # x_0 … x_{T-1}, (T, N, n)
         if self.weighting == "episode":
             values, states = values[:1], states[:1]
-        features = _state_features(states, group) if self.use_features else None
+        # The raw monomials: `solve_dual` centres and whitens each step's features over the
+        # samples of all processes, and the weights do not depend on their affine units, so
+        # standardising them first (`state_features`) only cost a pass (docs/algorithm.md §2
+        # step 3).
+        features = quadratic_features(states) if self.use_features else None
         solution = solve_dual(
             values,
             features,
@@ -406,21 +409,3 @@ def weighted_ml_update(
         **{f"policy/{k}": v for k, v in fit_metrics.items()},
         "time/fit": time.perf_counter() - start,
     }
-
-
-def _state_features(states: torch.Tensor, group: SampleGroup) -> torch.Tensor:
-    """`state_features` standardised over the samples of every process of ``group``.
-
-    One process: `state_features` itself. Several: the quadratic features, less their
-    mean over all N, over their std over all N (constant features zero, as there): each
-    process's features are its rows of the features of one process holding all N.
-    """
-    if group.size == 1:
-        return state_features(states)
-    phi = quadratic_features(states)  # (T, N, d)
-    total = sample_offset(group, phi.shape[-2])[1]
-    mean = group.sum(phi.sum(dim=-2, keepdim=True)) / total
-    phi.sub_(mean)
-    std = (group.sum(phi.square().sum(dim=-2, keepdim=True)) / total).sqrt()
-    constant = std <= 1e-12 * (1.0 + mean.abs())
-    return phi.div_(torch.where(constant, torch.ones_like(std), std)).masked_fill_(constant, 0.0)
