@@ -31,7 +31,8 @@ def logits(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """z = Ā/ν − θ̃ᵀφ, shape (B, N), and ν, shape (B,)."""
     nu = 1.0 / p.scale + beta.exp()
-    z = p.abar / nu[:, None] - (p.phi @ theta[:, :, None]).squeeze(-1)
+    # (1, k)·(k, N) per problem: several times faster than φ θ̃ as a column (problem.prepare)
+    z = p.abar / nu[:, None] - (theta[:, None, :] @ p.phi.transpose(-1, -2)).squeeze(-2)
     return z, nu
 
 

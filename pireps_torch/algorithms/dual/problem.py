@@ -298,7 +298,10 @@ def prepare(
     # of A (the last steps of the swing-up) and the problem stays well conditioned.
     mean = group.sum(values.sum(dim=-1, keepdim=True)) / num
     deviation = values - mean
-    fit = group.sum(phi.transpose(-1, -2) @ deviation[:, :, None]) / num
+    # Products with a vector are written as row vector × matrix, (1, N)·(N, k) and
+    # (1, k)·(k, N): MKL runs them 4-6× faster than matrix × column vector on these
+    # layouts (the first form gives the same bits).
+    fit = group.sum((deviation[:, None, :] @ phi).transpose(-1, -2)) / num
     # max |A − mean A| from the extremes: the same bits (rounding is monotonic and odd)
     spread = torch.maximum((extremes[:, :1] - mean).abs(), (-extremes[:, 1:] - mean).abs())[:, 0]
     # Where the values sit far from zero against their spread (an offset of 1e12 on values
@@ -307,7 +310,7 @@ def prepare(
     # taken from the deviations A − mean A there (exact: the values are close to their
     # mean). Elsewhere (every default run) the shift is 0.0, which leaves A's bits alone.
     shift = torch.where(mean.abs() > 4 * spread[:, None], mean, torch.zeros_like(mean))
-    residual = (values - shift) - (phi @ fit).squeeze(-1)
+    residual = (values - shift) - (fit.transpose(-1, -2) @ phi.transpose(-1, -2)).squeeze(-2)
     top = group.max(_amax(residual))[:, None]
     # the std in two passes over all samples: the mean, then the mean square about it
     centre_r = group.sum(residual.sum(dim=-1, keepdim=True)) / num
