@@ -121,7 +121,6 @@ def solve_newton(
     nu_out = nu.clone()
     theta = theta_out.clone() if theta0 is None else theta0 * nu[:, None]  # u = ν θ̃
     damping = p.phi.new_full((batch,), 1e-4)
-    eye = torch.eye(k + 1, dtype=theta.dtype, device=theta.device)
     # Buffers for the weighted columns, the logits and their exponentials, reused by every
     # iteration (`moments`).
     buffer = empty(workspace, "weighted", tile_shape(*design.shape), design)
@@ -153,7 +152,7 @@ def solve_newton(
             top, gram = current
             trial = None
             break
-        new_theta, new_beta = _step(grad, hess, theta, beta, beta_min, damping, nu, eye, k)
+        new_theta, new_beta = _step(grad, hess, theta, beta, beta_min, damping, nu, k)
         if trial is not None:
             new_theta, new_beta = _backtrack(accept, done, trial, theta, beta, new_theta, new_beta)
         new_nu = temperature(inv_scale, new_beta)
@@ -181,7 +180,7 @@ def solve_newton(
         trial = None
         if parallel and bool(done.all()):
             break
-        iterations[index] += (~done).long()
+        iterations.index_add_(0, index, (~done).long())
         if done.sum() * 4 >= done.numel():  # compact: drop the finished problems' rows
             finished = index[done]
             theta_out[finished], beta_out[finished] = theta[done], beta[done]
@@ -249,24 +248,26 @@ def _select(accept, trial, top, gram):
     )
 
 
-def _step(grad, hess, u, beta, beta_min, damping, nu, eye, k: int):
+def _step(grad, hess, u, beta, beta_min, damping, nu, k: int):
     """The damped Newton step from (u, β), at most MAX_BETA_STEP in β, with β projected
     onto [β_min, BETA_MAX]."""
     # At the floor of β with the gradient pushing further down, fix β (projected step).
     pinned = (beta <= beta_min + 1e-9) & (grad[:, k] > 0)
-    grad[:, k] = torch.where(pinned, 0.0, grad[:, k])
-    hess[:, k, :k] = torch.where(pinned[:, None], 0.0, hess[:, k, :k])
-    hess[:, :k, k] = torch.where(pinned[:, None], 0.0, hess[:, :k, k])
-    hess[:, k, k] = torch.where(pinned, 1.0, hess[:, k, k])
+    if bool(pinned.any()):  # rare: the bound η ≥ 0 active
+        grad[:, k] = torch.where(pinned, 0.0, grad[:, k])
+        hess[:, k, :k] = torch.where(pinned[:, None], 0.0, hess[:, k, :k])
+        hess[:, :k, k] = torch.where(pinned[:, None], 0.0, hess[:, :k, k])
+        hess[:, k, k] = torch.where(pinned, 1.0, hess[:, k, k])
     # The damping scales with the diagonal (Marquardt), with a floor of 1e-9 of the curvature
     # under uniform weights (whitened φ: Cov = I, so 1/ν in u and e^2β/ν in β), so that it
     # still shortens the step where all weight sits on one sample and the Hessian vanishes.
     e = beta.exp()
-    floor = torch.cat([(1.0 / nu)[:, None].expand(-1, k), (e * e / nu)[:, None]], dim=-1)
-    diag = torch.diagonal(hess, dim1=-2, dim2=-1).abs()
+    floor = torch.cat([nu.reciprocal()[:, None].expand(-1, k), (e * e / nu)[:, None]], dim=-1)
+    diagonal = torch.diagonal(hess, dim1=-2, dim2=-1)
+    diag = diagonal.abs()
     diag = torch.maximum(diag + 1e-12 * diag.amax(dim=-1, keepdim=True), 1e-9 * floor) + 1e-300
-    step = torch.linalg.solve(hess + damping[:, None, None] * diag[:, :, None] * eye, -grad)
-    step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
+    diagonal.add_(damping[:, None] * diag)  # hess is this iteration's own
+    step = torch.nan_to_num(torch.linalg.solve(hess, -grad), nan=0.0, posinf=0.0, neginf=0.0)
     step = step * (MAX_BETA_STEP / step[:, k].abs().clamp_min(MAX_BETA_STEP))[:, None]
     new_u = u + step[:, :k]
     new_beta = torch.maximum(torch.clamp(beta + step[:, k], max=BETA_MAX), beta_min)
