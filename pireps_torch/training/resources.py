@@ -33,8 +33,8 @@ def iteration_bytes(*, task: Any, policy: Any, num_samples: int) -> int:
     """Bytes of the tensors one batch of ``num_samples`` rollouts and its update hold at once.
 
     Per sample and step: the state (n), the command, the noise and the total control (3m),
-    reward and log-ratio (2), the dual's quadratic state features and their standardised copy
-    (2·(n(n+3)/2 + 1)), the fit's design row and its weighted copy (2·(n + 1 + m)); all in the
+    reward and log-ratio (2), the dual's quadratic state features and their whitened copy
+    (its design rows; 2·(n(n+3)/2 + 1)), the fit's design row and its weighted copy (2·(n + 1 + m)); all in the
     task's dtype, times `SLACK`. An upper bound: the temporaries of one step are freed before
     the next.
     """
