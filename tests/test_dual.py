@@ -288,6 +288,26 @@ def test_large_n_starts_from_a_subsample_and_reaches_the_cold_solution(monkeypat
     assert int(warm.iterations.max()) <= 4
 
 
+def test_the_weights_do_not_depend_on_the_features_affine_units():
+    # PI-REPS passes the raw quadratic features: the standardised ones (state_features)
+    # and any invertible affine map of them per problem give the same weights, because
+    # E_w φ = φ̂ is the same constraint for Aφ + b.
+    values, x = _problems(batch=4, dim=3)
+    raw = quadratic_features(x)
+    g = torch.Generator().manual_seed(5)
+    d = raw.shape[-1]
+    mix = torch.eye(d, dtype=torch.float64) + 0.3 * torch.randn(
+        4, d, d, generator=g, dtype=torch.float64
+    )
+    shift = 1e3 * torch.randn(4, 1, d, generator=g, dtype=torch.float64)
+    reference = solve_dual(values, state_features(x), kl_bound=EPS)
+    for features in (raw, raw @ mix.mT + shift):
+        sol = solve_dual(values, features, kl_bound=EPS)
+        _assert_identities(sol)
+        torch.testing.assert_close(sol.weights, reference.weights, rtol=0, atol=1e-9)
+        torch.testing.assert_close(sol.eta, reference.eta, rtol=1e-7, atol=0)
+
+
 def test_a_rejected_step_is_followed_by_the_point_halfway_to_it():
     # Problem 0 rejected its trial, 1 accepted it, 2 rejected it but is done: only 0 goes
     # back along its step; the others take the fresh step.
