@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from fractions import Fraction
+from pathlib import Path
 
 import pytest
 import torch
@@ -308,30 +309,38 @@ def test_the_weights_do_not_depend_on_the_features_affine_units():
         torch.testing.assert_close(sol.eta, reference.eta, rtol=1e-7, atol=0)
 
 
-def test_a_rejected_step_is_followed_by_the_point_halfway_to_it():
-    # Problem 0 rejected its trial, 1 accepted it, 2 rejected it but is done: only 0 goes
-    # back along its step; the others take the fresh step.
-    accept = torch.tensor([False, True, False])
-    done = torch.tensor([False, False, True])
-    theta, beta = torch.zeros(3, 2, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
-    trial = (
-        torch.full((3, 2), 2.0, dtype=torch.float64),
-        torch.full((3,), -1.0, dtype=torch.float64),
-    )
-    fresh_theta, fresh_beta = (
-        torch.full((3, 2), 7.0, dtype=torch.float64),
-        torch.full((3,), 3.0, dtype=torch.float64),
-    )
+def test_after_a_rejected_step_the_next_is_at_most_half_as_long():
+    # Problem 0 rejected a step of length 2 and its fresh step has length 4: the fresh
+    # step, cut to length 1. Problem 1 rejected a step of length 2 whose fresh successor
+    # is already short (0.5): as it is. Problem 2 accepted, problem 3 is done: their fresh
+    # steps, bit for bit.
+    f64 = {"dtype": torch.float64}
+    accept = torch.tensor([False, False, True, False])
+    done = torch.tensor([False, False, False, True])
+    theta, beta = torch.ones(4, 1, **f64), torch.zeros(4, **f64)
+    trial = (torch.ones(4, 1, **f64), torch.full((4,), 2.0, **f64))  # rejected: Δβ = 2
+    fresh_theta = torch.tensor([[1.0], [1.3], [7.0], [7.0]], **f64)
+    fresh_beta = torch.tensor([-4.0, 0.4, 3.0, 3.0], **f64)
     got_theta, got_beta = newton._backtrack(
         accept, done, trial, theta, beta, fresh_theta, fresh_beta
     )
     assert newton.BACKTRACK == 0.5
-    assert got_theta.tolist() == [[1.0, 1.0], [7.0, 7.0], [7.0, 7.0]]
-    assert got_beta.tolist() == [-0.5, 3.0, 3.0]
-    # nothing rejected: the fresh step, as it is
-    everything = torch.ones(3, dtype=torch.bool)
+    assert got_theta.tolist() == [[1.0], [1.3], [7.0], [7.0]]
+    assert got_beta.tolist() == [-1.0, 0.4, 3.0, 3.0]
+    everything = torch.ones(4, dtype=torch.bool)  # nothing rejected: the fresh steps
     same = newton._backtrack(everything, done, trial, theta, beta, fresh_theta, fresh_beta)
     assert same[0] is fresh_theta and same[1] is fresh_beta
+
+
+def test_a_step_whose_first_direction_stays_rejected_is_solved():
+    # One step dual of a seeded default run (iteration 132, N = 1600): its first Newton
+    # direction from the cold start is rejected at every length down to 1e-7, so halving
+    # along it alone stalled and the problem took the θ = 0 fallback; the fresh steps of
+    # the raised damping, halved in length, reach the optimum.
+    data = torch.load(Path(__file__).parent / "data" / "dual_stall_step.pt", weights_only=True)
+    sol = solve_dual(data["values"], data["features"], kl_bound=data["kl_bound"])
+    _assert_identities(sol, eps=data["kl_bound"], tol=1e-8)
+    assert int(sol.iterations.max()) <= 40
 
 
 def test_backtracking_reaches_the_damped_solvers_optimum_in_fewer_iterations(monkeypatch):

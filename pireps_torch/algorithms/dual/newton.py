@@ -221,22 +221,30 @@ def _accept(trial, theta, beta, nu, value, damping, done, kl_bound: float, num: 
 
 
 def _backtrack(accept, done, trial, theta, beta, new_theta, new_beta):
-    """The next trial points: halfway back along the rejected step where the last trial was
-    rejected (the problems not done), else the fresh damped Newton step.
+    """The next trial points: where the last trial was rejected (the problems not done), the
+    fresh damped Newton step shortened to at most BACKTRACK of the rejected step's length,
+    else the fresh step as it is.
 
     A rejected step is far from the quadratic model (weights that change exponentially
-    with β); halving it keeps its direction, where a fresh step from a raised damping
-    alone took several rejections in a row to become short enough, each costing an
-    iteration. The raised damping still applies to the problem's next fresh step.
+    with β). The damping raised by the rejection alone shortens the next step only a little
+    while it is small, so that several rejections in a row, each costing an iteration, were
+    needed before a step was short enough; the cap halves the length at every rejection.
+    The step keeps the raised damping's direction, which turns towards the scaled gradient
+    as the damping grows: along the rejected direction itself a step can stay rejected
+    however short (met on a default run: 23 halvings from the cold start, then the stall).
     """
     back = ~accept & ~done
     if not bool(back.any()):  # the usual case: every trial was accepted
         return new_theta, new_beta
-    theta_back = theta + BACKTRACK * (trial[0] - theta)
-    beta_back = beta + BACKTRACK * (trial[1] - beta)  # inside [β_min, BETA_MAX], as both ends
+    fresh = torch.cat([new_theta - theta, (new_beta - beta)[:, None]], dim=-1)
+    rejected = torch.cat([trial[0] - theta, (trial[1] - beta)[:, None]], dim=-1)
+    length = torch.linalg.vector_norm(fresh, dim=-1)
+    limit = BACKTRACK * torch.linalg.vector_norm(rejected, dim=-1)
+    scale = (limit / length.clamp_min(1e-300)).clamp(max=1.0)  # inside the box: β's too
+    short = back & (length > limit)
     return (
-        torch.where(back[:, None], theta_back, new_theta),
-        torch.where(back, beta_back, new_beta),
+        torch.where(short[:, None], theta + scale[:, None] * fresh[:, :-1], new_theta),
+        torch.where(short, beta + scale * fresh[:, -1], new_beta),
     )
 
 
