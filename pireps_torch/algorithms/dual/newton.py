@@ -38,10 +38,10 @@ from pireps_torch.distributed import SampleGroup
 # 18.8 / 101 without a limit in (θ̃, β); 0.25 and 1 take more.
 MAX_BETA_STEP = 0.5
 
-# The fraction of a rejected step that the next trial takes (`_backtrack`). Measured on the
-# 60 solves (70 step duals each) of a seeded 60-iteration default run: 15.8 batch
-# iterations per solve against 19.7 with the damping alone, 7 problems of 4200 needing 20
-# or more iterations against 76, and 20% less time per solve; 0.3 and 0.7 took more.
+# The longest step after a rejected one, as a fraction of its length (`_backtrack`).
+# Measured on the 60 solves (70 step duals each) of a seeded 60-iteration default run:
+# 15.8 batch iterations per solve against 19.7 with the damping alone, 8 problems of 4200
+# needing 20 or more iterations against 76; 0.3 and 0.7 took 17.5 and 16.5.
 BACKTRACK = 0.5
 
 
