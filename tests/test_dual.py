@@ -345,8 +345,8 @@ def test_a_step_whose_first_direction_stays_rejected_is_solved():
 
 def test_backtracking_reaches_the_damped_solvers_optimum_in_fewer_iterations(monkeypatch):
     # Cauchy-tailed values put the weight on a few samples, where full Newton steps are
-    # rejected: going halfway back along a rejected step reaches the same optimum as
-    # raising the damping alone, in fewer iterations on these problems.
+    # rejected: cutting the next step to half the rejected one's length reaches the same
+    # optimum as raising the damping alone, in fewer iterations on these problems.
     g = torch.Generator().manual_seed(0)
     x = torch.randn(8, 800, 4, generator=g, dtype=torch.float64)
     u = torch.rand(8, 800, generator=g, dtype=torch.float64)

@@ -34,9 +34,9 @@ def iteration_bytes(*, task: Any, policy: Any, num_samples: int) -> int:
 
     Per sample and step: the state (n), the command, the noise and the total control (3m),
     reward and log-ratio (2), the dual's quadratic state features and their whitened copy
-    (its design rows; 2·(n(n+3)/2 + 1)), the fit's design row and its weighted copy (2·(n + 1 + m)); all in the
-    task's dtype, times `SLACK`. An upper bound: the temporaries of one step are freed before
-    the next.
+    (its design rows; 2·(n(n+3)/2 + 1)), the fit's design row and its weighted copy
+    (2·(n + 1 + m)); all in the task's dtype, times `SLACK`. An upper bound: the temporaries
+    of one step are freed before the next.
     """
     n, m, horizon = task.state_dim, task.action_dim, task.horizon
     features = n * (n + 3) // 2 + 1

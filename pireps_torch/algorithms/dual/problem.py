@@ -299,8 +299,8 @@ def prepare(
     mean = group.sum(values.sum(dim=-1, keepdim=True)) / num
     deviation = values - mean
     # Products with a vector are written as row vector × matrix, (1, N)·(N, k) and
-    # (1, k)·(k, N): MKL runs them 4-6× faster than matrix × column vector on these
-    # layouts (the first form gives the same bits).
+    # (1, k)·(k, N): MKL runs them 2-6× faster than matrix × column vector on these
+    # layouts (docs/performance.md; the first form gives the same bits).
     fit = group.sum((deviation[:, None, :] @ phi).transpose(-1, -2)) / num
     # max |A − mean A| from the extremes: the same bits (rounding is monotonic and odd)
     spread = torch.maximum((extremes[:, :1] - mean).abs(), (-extremes[:, 1:] - mean).abs())[:, 0]
