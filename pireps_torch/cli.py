@@ -60,6 +60,7 @@ from pireps_torch.launch import (
     launch_environment,
     leave_process_group,
 )
+from pireps_torch.startup import freeze_imported
 from pireps_torch.tasks.base import resolve_dtype
 from pireps_torch.threads import apply_config_threads, check_threads
 from pireps_torch.training import ProgressCallback, Trainer, TrainingFailed
@@ -603,7 +604,12 @@ def _in_group() -> bool:
 
 
 def main() -> None:
-    """Console-script entry point (``pireps-train``)."""
+    """Console-script entry point (``pireps-train``).
+
+    The process is the CLI's, so the imported modules are frozen out of the garbage
+    collector's sight for the rest of it (`pireps_torch.startup.freeze_imported`).
+    """
+    freeze_imported()
     _hydra_main()
 
 

@@ -30,6 +30,7 @@ import torch
 
 from pireps_torch.evaluation import evaluate
 from pireps_torch.logger import flatten_config
+from pireps_torch.startup import collection_deferred
 from pireps_torch.training.faults import FAULTS
 from pireps_torch.training.persistence import RESUMABLE_KEYS
 
@@ -174,7 +175,8 @@ class SwingUpPictureCallback(Callback):
     def on_training_end(self, trainer: Trainer) -> None:
         if not trainer.is_writer:
             return
-        from pireps_torch.render import can_render, swing_up_image
+        with collection_deferred():  # matplotlib (`pireps_torch.startup`)
+            from pireps_torch.render import can_render, swing_up_image
 
         if not can_render(trainer.task):
             return
