@@ -1,9 +1,10 @@
 """The cyclic garbage collector around the import of torch and the exit of the CLI.
 
-Importing the package (torch, tensorboard, hydra) and the picture's matplotlib creates some
-250 000 long-lived objects. The collector's full passes over them while they are being
-created find nothing to free, and so do its passes at interpreter exit; together they are
-about 0.8 s of a double-link run of 10 s (docs/performance.md, "Start-up and exit").
+Importing the package (torch, tensorboard, hydra) and the picture's matplotlib creates about
+240 000 long-lived objects. The collector's full passes over them while they are being
+created find nothing to free, and so do its passes at interpreter exit; together they cost
+every run of the CLI 0.5-0.9 s, whatever its length (docs/performance.md, "Start-up and
+exit").
 """
 
 from __future__ import annotations
