@@ -176,22 +176,28 @@ def rollout(
     else:
         noise = torch.zeros_like(commands)
     states[0] = x
-    for t in range(horizon):
-        u = policy.mean(t, x) if deterministic else policy.sample(t, x, generator)
-        commands[t] = u
-        if scale_each_step:
-            noise[t] = noise[t] @ noise_tril.T
-        torch.add(commands[t], noise[t], out=controls[t])
-        applied = controls[t]
-        if task.clip_command:  # the toolbox: saturate the command, then add the noise
-            applied = task.saturate(u) + noise[t]
-        x = dynamics.step(t, x, applied, generator)
-        if t == 0 and x.shape != states.shape[1:]:  # a system of one's own: once, not per step
-            raise ValueError(
-                f"task.dynamics.step must return states of shape (N, n) = {tuple(states.shape[1:])}, "
-                f"got {tuple(x.shape)}"
-            )
-        states[t + 1] = x
+    # The steps run in inference mode: each of their thousands of small ops skips autograd's
+    # bookkeeping (no version counters, no views tracked), 12-18% of the rollout at
+    # N = 800 (docs/performance.md). What they compute is written into the outputs above,
+    # which stay ordinary tensors; what the policy and the dynamics create here and keep is
+    # an inference tensor (docs/custom_tasks.md).
+    with torch.inference_mode():
+        for t in range(horizon):
+            u = policy.mean(t, x) if deterministic else policy.sample(t, x, generator)
+            commands[t] = u
+            if scale_each_step:
+                noise[t] = noise[t] @ noise_tril.T
+            torch.add(commands[t], noise[t], out=controls[t])
+            applied = controls[t]
+            if task.clip_command:  # the toolbox: saturate the command, then add the noise
+                applied = task.saturate(u) + noise[t]
+            x = dynamics.step(t, x, applied, generator)
+            if t == 0 and x.shape != states.shape[1:]:  # a system of one's own: once
+                raise ValueError(
+                    "task.dynamics.step must return states of shape (N, n) = "
+                    f"{tuple(states.shape[1:])}, got {tuple(x.shape)}"
+                )
+            states[t + 1] = x
     # One reduction finds out whether anything diverged (a NaN or Inf anywhere makes the
     # sum non-finite); only then is the first bad step located.
     if not bool(torch.isfinite(states.sum())):

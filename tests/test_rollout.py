@@ -125,3 +125,44 @@ def test_without_control_noise_the_mean_policy_is_stepped_by_hand():
         u = torch.maximum(torch.minimum(policy.mean(t, x), task.torque_limit), -task.torque_limit)
         x = task.dynamics.step(t, x, u)
     assert torch.equal(traj.states[-1], x)
+
+
+def test_the_steps_run_in_inference_mode_and_the_outputs_are_ordinary_tensors():
+    """The per-step ops skip autograd's bookkeeping; what the rollout returns, and the
+    policy's cached Cholesky factors, stay usable in autograd afterwards."""
+    task, policy = _setup()
+    seen = []
+    step = task.dynamics.step
+
+    def recording_step(t, x, u, generator=None):
+        seen.append(torch.is_inference_mode_enabled())
+        return step(t, x, u, generator)
+
+    task.dynamics.step = recording_step
+    traj = rollout(task, policy, 30, generator=torch.Generator().manual_seed(3))
+    assert seen == [True] * task.horizon
+    assert not torch.is_inference_mode_enabled()
+    for name in ("states", "commands", "noise", "controls", "rewards", "log_ratio"):
+        assert not getattr(traj, name).is_inference(), name
+    assert not policy.exploration_tril().is_inference()
+    # the fit's side of it: a log-density through the cached factors, differentiated
+    mean = traj.commands.clone().requires_grad_()
+    residual = traj.controls - mean
+    tril = policy.exploration_tril()
+    z = torch.linalg.solve_triangular(tril[:, None], residual[..., None], upper=False)
+    z.square().sum().backward()
+    assert mean.grad is not None and torch.isfinite(mean.grad).all()
+
+
+def test_an_mlp_policy_fits_what_its_rollout_sampled():
+    """Its forward pass runs in the rollout's inference mode, its fit with autograd on the
+    sampled states and controls."""
+    from pireps_torch.policies import MLPPolicy
+
+    task = SwingUpTask(num_links=2, horizon=6, reward_steps=3)
+    policy = MLPPolicy(horizon=6, state_dim=4, action_dim=2, hidden_sizes=(8,), epochs=2)
+    before = [p.detach().clone() for p in policy.parameters()]
+    traj = rollout(task, policy, 40, generator=torch.Generator().manual_seed(4))
+    weights = torch.full((6, 40), 1.0 / 40, dtype=torch.float64)
+    policy.fit(traj.states[:-1], traj.controls, weights, task.noise_cov)
+    assert any(not torch.equal(a, b) for a, b in zip(before, policy.parameters(), strict=True))

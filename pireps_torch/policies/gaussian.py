@@ -260,7 +260,10 @@ class GaussianPolicy(SelfDescribing, nn.Module):
         key = (cov.data_ptr(), cov._version, cov.dtype, cov.device, cov.shape)
         cached = self.__dict__.get("_tril_cache")
         if cached is None or cached[0] != key:
-            cached = (key, torch.linalg.cholesky(cov))
+            # An ordinary tensor even when first asked for inside a rollout's inference mode:
+            # it is used again outside it (a fit's log-density may need it for backward).
+            with torch.inference_mode(False):
+                cached = (key, torch.linalg.cholesky(cov))
             self.__dict__["_tril_cache"] = cached
         return cached[1]
 
