@@ -177,7 +177,7 @@ def rollout(
         noise = torch.zeros_like(commands)
     states[0] = x
     # The steps run in inference mode: each of their thousands of small ops skips autograd's
-    # bookkeeping (no version counters, no views tracked), 12-18% of the rollout at
+    # bookkeeping (no version counters, no views tracked): 1.2-1.3x the rollout at
     # N = 800 (docs/performance.md). What they compute is written into the outputs above,
     # which stay ordinary tensors; what the policy and the dynamics create here and keep is
     # an inference tensor (docs/custom_tasks.md).
