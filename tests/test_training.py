@@ -205,3 +205,27 @@ def test_the_jobs_of_a_multirun_are_those_hydras_basic_sweeper_runs(overrides):
         batches = BasicSweeper.split_arguments(parser.parse_overrides(arguments), None)
     assert ours == [list(job) for batch in batches for job in batch]
     assert len(ours) > 1
+
+
+class KeepsAStepState(LinearGaussianPolicy):
+    """Keeps the last state it sampled at (an inference tensor: made in the rollout's
+    steps) and scales it in place in its fit, outside the rollout."""
+
+    def sample(self, t, x, generator=None):
+        self.last_state = x * 1.0
+        return super().sample(t, x, generator)
+
+    def fit(self, x, u_total, weights, noise_cov, **kw):
+        self.last_state.mul_(0.5)
+        return super().fit(x, u_total, weights, noise_cov, **kw)
+
+
+def test_a_tensor_kept_from_the_rollout_steps_is_explained(tmp_path):
+    task, _, algorithm = _parts()
+    policy = KeepsAStepState(
+        horizon=task.horizon, state_dim=task.state_dim, action_dim=task.action_dim
+    )
+    with pytest.raises(RuntimeError, match=r"inference_mode\(False\)") as caught:
+        train(task, policy, algorithm, iterations=1, output_dir=tmp_path, eval_samples=16)
+    assert "nference tensor" in str(caught.value.__cause__)  # torch's own words first
+    assert "docs/custom_tasks.md" in str(caught.value)

@@ -29,6 +29,23 @@ class TrainingFailed(RuntimeError):
         return (_training_failed, (str(self), self.iteration, self.checkpoint_iteration))
 
 
+def explain_inference_tensor(err: RuntimeError) -> RuntimeError | None:
+    """torch's refusal to use an inference tensor, with where this one came from; None for
+    any other error. The rollout's steps run under ``torch.inference_mode()``, so a tensor
+    that a policy's ``sample`` / ``mean`` or a dynamics' ``step`` makes there and keeps is
+    one (docs/custom_tasks.md)."""
+    text = str(err)
+    if "nference tensor" not in text:
+        return None
+    return RuntimeError(
+        f"{text.rstrip('. ')}. An inference tensor here is one that the policy's sample / "
+        "mean or the dynamics' step made inside the rollout, which runs its steps under "
+        "torch.inference_mode(), and kept for later: build what those methods keep under "
+        "`with torch.inference_mode(False):`, or clone it before it is used outside the "
+        "rollout (docs/custom_tasks.md)"
+    )
+
+
 def _training_failed(message: str, iteration: int, checkpoint: int | None) -> TrainingFailed:
     return TrainingFailed(message, iteration=iteration, checkpoint_iteration=checkpoint)
 

@@ -61,6 +61,7 @@ from pireps_torch.training.faults import (
     TrainingFailed,
     check_finite_batch,
     check_finite_policy,
+    explain_inference_tensor,
 )
 from pireps_torch.training.persistence import RunState
 from pireps_torch.training.resources import (
@@ -415,6 +416,11 @@ class Trainer:
             check_finite_policy(self.policy)
         except FAULTS as err:
             raise self.failure(iteration, stage, err) from err
+        except RuntimeError as err:
+            explained = explain_inference_tensor(err)
+            if explained is None:
+                raise
+            raise explained from err
         state.iteration, state.algorithm_state = iteration, algorithm_state
         if self.average is not None:
             self.average.update(self.policy, iteration)
