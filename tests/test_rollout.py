@@ -8,6 +8,7 @@ import torch
 
 from pireps_torch.algorithms.values import path_values
 from pireps_torch.evaluation import evaluate
+from pireps_torch.gaussian import log_density
 from pireps_torch.policies import LinearGaussianPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks import SwingUpTask
@@ -147,10 +148,7 @@ def test_the_steps_run_in_inference_mode_and_the_outputs_are_ordinary_tensors():
     assert not policy.exploration_tril().is_inference()
     # the fit's side of it: a log-density through the cached factors, differentiated
     mean = traj.commands.clone().requires_grad_()
-    residual = traj.controls - mean
-    tril = policy.exploration_tril()
-    z = torch.linalg.solve_triangular(tril[:, None], residual[..., None], upper=False)
-    z.square().sum().backward()
+    log_density(traj.controls - mean, policy.exploration_tril()).sum().backward()
     assert mean.grad is not None and torch.isfinite(mean.grad).all()
 
 
