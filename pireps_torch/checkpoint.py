@@ -36,6 +36,7 @@ import torch
 
 from pireps_torch.describe import class_path as _class_path_of_type
 from pireps_torch.describe import describe
+from pireps_torch.validation import is_finite
 
 FORMAT = "pireps_torch.checkpoint/1"
 # A run with average_from stores the running mean of its iterates under this key
@@ -331,7 +332,7 @@ def check_policy_state(
                 f"{where}[{name!r}] is {value.dtype} of shape {tuple(value.shape)}, "
                 f"{class_path(policy)} has {expected.dtype} of shape {tuple(expected.shape)}"
             )
-        if value.is_floating_point() and not torch.isfinite(value).all():
+        if value.is_floating_point() and not is_finite(value):
             bad = int((~torch.isfinite(value)).sum())
             raise CheckpointError(f"{where}[{name!r}] has {bad} NaN/Inf entries")
         if (

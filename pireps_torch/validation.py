@@ -182,9 +182,25 @@ def check_tensor(
     return value
 
 
+def is_finite(value: torch.Tensor) -> bool:
+    """Whether every entry of ``value`` is finite, from one sum.
+
+    A NaN or ±Inf anywhere makes the sum non-finite, so a finite sum proves the tensor
+    finite; only a non-finite sum, which finite entries that overflow when added also give,
+    is checked entry by entry. On CPU the sum is 10-25× cheaper than
+    ``torch.isfinite(value).all()``, which builds full-size temporaries
+    (docs/performance.md, "Finite checks and the features' buffer").
+    """
+    if not (value.is_floating_point() or value.is_complex()):
+        return True  # integers and booleans are always finite
+    if bool(torch.isfinite(value.detach().sum())):
+        return True
+    return bool(torch.isfinite(value).all())
+
+
 def check_finite(name: str, value: torch.Tensor) -> None:
-    """No NaN or Inf in ``value`` (one reduction), else a ValueError naming how many."""
-    if not bool(torch.isfinite(value).all()):
+    """No NaN or Inf in ``value`` (`is_finite`), else a ValueError naming how many."""
+    if not is_finite(value):
         bad = int((~torch.isfinite(value)).sum())
         raise ValueError(
             f"{name} holds {bad} NaN/Inf value(s) of {value.numel()}; it must be finite"

@@ -18,7 +18,7 @@ from pireps_torch.evaluation import evaluate
 from pireps_torch.policies import LinearGaussianPolicy, MixturePolicy, MLPPolicy
 from pireps_torch.rollout import rollout
 from pireps_torch.tasks.linear_quadratic import double_integrator
-from pireps_torch.validation import ConfigError
+from pireps_torch.validation import ConfigError, is_finite
 
 FAMILIES = (LinearGaussianPolicy, MLPPolicy, MixturePolicy)
 T, N = 5, 4
@@ -395,3 +395,25 @@ def test_the_checks_leave_the_numbers_unchanged(task):
     a = rollout(task, policy, 16, generator=torch.Generator().manual_seed(3))
     b = rollout(task, policy, 16, generator=torch.Generator().manual_seed(3))
     assert torch.equal(a.states, b.states) and torch.equal(a.log_ratio, b.log_ratio)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.float16, torch.complex128])
+def test_is_finite_agrees_with_the_entrywise_check(dtype):
+    # One sum decides unless it is not finite: then the entries decide, so finite entries
+    # whose sum overflows are still finite and a NaN or Inf anywhere is always found.
+    big = torch.finfo(torch.float64 if dtype.is_complex else dtype).max
+    cases = {
+        "finite": torch.randn(7, 30, 3, generator=torch.Generator().manual_seed(0)),
+        "sum overflows": torch.full((4,), big / 2, dtype=dtype),
+        "nan": torch.tensor([1.0, float("nan"), 2.0]),
+        "inf": torch.tensor([1.0, float("inf")]),
+        "-inf": torch.tensor([float("-inf"), 1.0]),
+        "inf and -inf": torch.tensor([float("inf"), float("-inf")]),
+        "empty": torch.empty(0, 3),
+    }
+    assert not torch.isfinite(cases["sum overflows"].sum())  # the entrywise path is taken
+    for name, value in cases.items():
+        value = value.to(dtype)
+        assert is_finite(value) == bool(torch.isfinite(value).all()), name
+    assert not is_finite(torch.tensor([0.0, float("nan")], requires_grad=True))
+    assert is_finite(torch.arange(5)) and is_finite(torch.ones(3, dtype=torch.bool))

@@ -7,6 +7,7 @@ import torch
 from pireps_torch.distributed import PeerFailed
 from pireps_torch.policies.base import Policy
 from pireps_torch.rollout import Trajectories
+from pireps_torch.validation import is_finite
 
 # What stops a run in the iteration it happens (RolloutDiverged is a FloatingPointError;
 # PeerFailed: such a fault, or any error, in another process of a data-parallel run).
@@ -58,7 +59,7 @@ def check_finite_batch(traj: Trajectories) -> None:
     """
     for name in ("rewards", "log_ratio", "controls"):
         values = getattr(traj, name)
-        if not torch.isfinite(values).all():
+        if not is_finite(values):
             finite = torch.isfinite(values).reshape(values.shape[0], values.shape[1], -1)
             bad = ~finite.all(-1)  # (T, N)
             step = int(bad.any(-1).nonzero()[0])
@@ -73,7 +74,7 @@ def check_finite_policy(policy: Policy) -> None:
     bad = {
         name: int((~torch.isfinite(value)).sum())
         for name, value in policy.state_dict().items()
-        if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all()
+        if torch.is_tensor(value) and value.is_floating_point() and not is_finite(value)
     }
     if bad:
         parts = ", ".join(f"{name}: {count} non-finite" for name, count in bad.items())

@@ -47,7 +47,7 @@ from pireps_torch.logger import flatten_config
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
 from pireps_torch.training.averaging import PolicyAverage
-from pireps_torch.validation import ConfigError
+from pireps_torch.validation import ConfigError, is_finite
 
 log = logging.getLogger(__name__)
 
@@ -384,7 +384,7 @@ def _set_generator_state(where: str, name: str, gen: torch.Generator, state: Any
 def _check_finite_tensors(where: str, plain: Any) -> None:
     """No NaN/Inf in any floating tensor or float of a plain structure."""
     if isinstance(plain, torch.Tensor):
-        if plain.is_floating_point() and not torch.isfinite(plain).all():
+        if plain.is_floating_point() and not is_finite(plain):
             raise CheckpointError(f"{where} holds NaN/Inf")
     elif isinstance(plain, float) and not math.isfinite(plain):
         raise CheckpointError(f"{where} holds {plain}")

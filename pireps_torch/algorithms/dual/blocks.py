@@ -17,6 +17,7 @@ from pireps_torch.algorithms.dual.problem import (
     Problem,
     Shares,
     Workspace,
+    all_finite,
     prepare,
     validate,
 )
@@ -190,7 +191,7 @@ def _solve_block(
 
     weights, kl, feature_error = check_identities(p, theta, beta)
     active = beta > p.beta_min + 1e-9
-    ok = torch.isfinite(weights).all(dim=-1) & (feature_error <= check_tolerance)
+    ok = all_finite(weights) & (feature_error <= check_tolerance)
     ok &= torch.where(
         active, (kl - kl_bound).abs() <= check_tolerance, kl <= kl_bound + check_tolerance
     )
