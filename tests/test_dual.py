@@ -76,6 +76,19 @@ def test_raw_features_of_order_1e6_are_handled():
     assert (_feature_residual(sol, raw) < 1e-6).all()
 
 
+def test_quadratic_features_are_the_monomials_and_fill_a_given_buffer():
+    x = torch.randn(3, 5, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    i, j = torch.triu_indices(4, 4)
+    expected = torch.cat([x, x[..., i] * x[..., j]], dim=-1)  # x_i x_j for i <= j, row-major
+    assert torch.equal(quadratic_features(x), expected)
+    buffer = torch.full((3, 5, 14), float("nan"), dtype=torch.float64)
+    assert quadratic_features(x, out=buffer) is buffer and torch.equal(buffer, expected)
+    with pytest.raises(ValueError, match=r"out must be a contiguous torch.float64 tensor of shape"):
+        quadratic_features(x, out=torch.empty(3, 5, 13, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"got torch.float32 of shape \(3, 5, 14\)"):
+        quadratic_features(x, out=torch.empty(3, 5, 14))
+
+
 def test_weights_have_the_exponential_family_form():
     """log w = (A − θᵀφ)/(η+1) + c: after removing A/(η+1), log w is affine in φ."""
     values, x = _problems(batch=4, scale=1e3)

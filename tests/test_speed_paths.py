@@ -11,6 +11,7 @@ import sys
 import pytest
 import torch
 
+from pireps_torch.algorithms import PIREPS
 from pireps_torch.algorithms.dual import Workspace, blocks, objective, solve_dual
 from pireps_torch.algorithms.features import state_features
 from pireps_torch.dynamics import NLinkPendulum, fused, nlink
@@ -320,6 +321,23 @@ def test_a_kept_workspace_reuses_its_memory_and_changes_no_result():
     finally:
         blocks.GROUP_ELEMENTS = saved
     torch.testing.assert_close(in_blocks.weights, plain.weights, rtol=1e-12, atol=1e-15)
+
+
+def test_pireps_keeps_the_features_in_its_workspace_with_the_same_weights():
+    """PIREPS writes the dual's features into its workspace: a second call reuses the first
+    call's buffer, and both give a fresh PIREPS's weights, bit for bit."""
+    task = SwingUpTask(num_links=2)
+    policy = LinearGaussianPolicy.for_task(task)
+    batch = rollout(task, policy, 64, generator=torch.Generator().manual_seed(2))
+    kept, fresh = PIREPS(num_samples=64), PIREPS(num_samples=64)
+    first, state = kept.weights(batch, 1.0, kept.init_state())
+    buffer = kept._dual_workspace._buffers["features"]
+    assert buffer.numel() == task.horizon * 64 * 14  # the quadratic features of the 4 states
+    second, _ = kept.weights(batch, 1.0, state)
+    assert kept._dual_workspace._buffers["features"].data_ptr() == buffer.data_ptr()
+    reference, _ = fresh.weights(batch, 1.0, fresh.init_state())
+    assert torch.equal(second.weights, reference.weights)
+    assert torch.equal(first.weights, reference.weights)
 
 
 @pytest.mark.parametrize("m", [1, 2, 4, 5])

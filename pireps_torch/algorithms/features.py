@@ -5,17 +5,34 @@ from __future__ import annotations
 import torch
 
 
-def quadratic_features(x: torch.Tensor) -> torch.Tensor:
+def quadratic_features(x: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
     """All linear and quadratic monomials of the state.
 
     Args:
         x: states, shape (..., n).
+        out: where to write them, contiguous, of the result's shape and x's dtype and
+            device (a buffer kept across iterations: at N = 80 000 a fresh one costs more
+            in page faults than the products). None: a new tensor.
 
     Returns:
         φ(x) = [x_1 … x_n, x_i x_j for i ≤ j], shape (..., n + n(n+1)/2).
     """
     n = x.shape[-1]
-    phi = x.new_empty((*x.shape[:-1], n + n * (n + 1) // 2))
+    shape = (*x.shape[:-1], n + n * (n + 1) // 2)
+    if out is None:
+        phi = x.new_empty(shape)
+    elif (
+        out.shape != shape
+        or out.dtype != x.dtype
+        or out.device != x.device
+        or not out.is_contiguous()
+    ):
+        raise ValueError(
+            f"out must be a contiguous {x.dtype} tensor of shape {shape} on {x.device}, "
+            f"got {out.dtype} of shape {tuple(out.shape)} on {out.device}"
+        )
+    else:
+        phi = out
     phi[..., :n] = x
     start = n
     for i in range(n):  # x_i x_j for j >= i, written in place: no (..., d) temporaries

@@ -177,7 +177,12 @@ class PIREPS(AlgorithmDefaults):
         # samples of all processes, and the weights do not depend on their affine units, so
         # standardising them first (`state_features`) only cost a pass (docs/algorithm.md §2
         # step 3).
-        features = quadratic_features(states) if self.use_features else None
+        features = None
+        if self.use_features:  # written into the workspace: `solve_dual` centres them there
+            n = states.shape[-1]
+            shape = (*states.shape[:-1], n + n * (n + 1) // 2)
+            buffer = self._dual_workspace.empty("features", shape, states)
+            features = quadratic_features(states, out=buffer)
         solution = solve_dual(
             values,
             features,
