@@ -78,7 +78,8 @@ def train(
 
     Returns:
         The run's summary, as in metrics.json: ``status``, ``final`` (the last evaluation's
-        ``eval/…`` figures), ``wall_time_s``, ``output_dir``, ``history`` excluded.
+        ``eval/…`` figures), ``wall_time_s``, ``math_threads`` (torch's intra-op threads,
+        on which bitwise reproducibility depends), ``output_dir``, ``history`` excluded.
 
     Raises:
         TrainingFailed: a numerical fault stopped the run; the last good checkpoint is kept.

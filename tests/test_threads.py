@@ -242,3 +242,20 @@ def test_a_run_resumes_with_another_thread_setting():
 
     assert config_differences({"threads": "auto", "seed": 0}, {"threads": 2, "seed": 0}) == []
     assert config_differences({"seed": 0}, {"threads": "auto", "seed": 0}) == []
+
+
+def test_the_run_summary_records_the_threads_it_computed_with(tmp_path, torch_threads):
+    # Results are bit-for-bit reproducible at one thread count only: metrics.json says which.
+    import json
+
+    import pireps_torch as pt
+    from pireps_torch.tasks.linear_quadratic import double_integrator
+
+    task = double_integrator()
+    policy = pt.LinearGaussianPolicy.for_task(task)
+    algorithm = pt.PIREPS(num_samples=32)
+    summary = pt.train(
+        task, policy, algorithm, iterations=1, eval_samples=16, output_dir=tmp_path, threads=1
+    )
+    assert summary["math_threads"] == 1 == torch.get_num_threads()
+    assert json.loads((tmp_path / "metrics.json").read_text())["math_threads"] == 1

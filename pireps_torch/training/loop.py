@@ -307,6 +307,9 @@ class Trainer:
             "iteration": state.iteration,
             "checkpoint_iteration": state.checkpoint_iteration,
             "resumed_from": state.resumed_from,
+            # What the run computed with: results are bit-for-bit reproducible at a given
+            # count only (reductions split over threads add in another order).
+            "math_threads": torch.get_num_threads(),
         }
         try:
             self._hook(callbacks, "on_training_start")
