@@ -58,7 +58,8 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
   2 shards, one each) against one process with 2 threads and one with 1 thread drawing the
   same 2 shards: seconds per phase (the slowest process), the speed-up over 2 threads, the
   parallel efficiency against 1 thread (t₁ / (P · t_P)), the dual's identities at P = 2, the
-  largest relative difference of the updated policies, and the all-reduces of one iteration
+  largest relative difference of the updated policies, the most P = 2 could gain over
+  2 threads at 100% efficiency (2 · t_2thr / t₁), and the all-reduces of one iteration
   (calls, bytes, per Newton iteration of the dual). Each configuration runs in fresh
   processes, each timing its second iteration (the first, of the same size, warms up), in
   ``--distributed-repeats`` rounds (default 3) in which the three configurations take turns;
@@ -1704,6 +1705,13 @@ def bench_distributed(num: int, repeats: int = 1) -> None:
         f"(dual {100 * single['dual'] / (2 * two['dual']):.0f}%, rollout "
         f"{100 * single['rollout'] / (2 * two['rollout']):.0f}%); updated policy, P = 2 against "
         f"1 process: largest difference {diff:.1e} of the largest entry"
+    )
+    # P = 2 is s× faster than 2 threads exactly when its efficiency is s · t₁ / (2 · t_2thr):
+    # the better the threads scale, the less processes can gain over them.
+    print(
+        f"a second thread gave {single['total'] / threaded['total']:.2f}× here, so P = 2 at "
+        f"100% efficiency would be {2 * threaded['total'] / single['total']:.2f}× faster than "
+        "2 threads"
     )
     comm, dual = two["update_comm"], two["dual_comm"]
     if not dual:
