@@ -9,7 +9,7 @@ import torch
 from pireps_torch.gaussian import log_density
 from pireps_torch.policies.base import Policy
 from pireps_torch.tasks.base import Task
-from pireps_torch.validation import check_count, check_generator
+from pireps_torch.validation import check_count, check_generator, is_finite
 
 
 def check_rollout_parts(
@@ -198,16 +198,15 @@ def rollout(
                     f"{tuple(states.shape[1:])}, got {tuple(x.shape)}"
                 )
             states[t + 1] = x
-    # One reduction finds out whether anything diverged (a NaN or Inf anywhere makes the
-    # sum non-finite); only then is the first bad step located.
-    if not bool(torch.isfinite(states.sum())):
+    # One reduction finds out whether anything diverged (`is_finite`); only then is the
+    # first bad step located.
+    if not is_finite(states):
         finite = torch.isfinite(states).flatten(1).all(dim=-1)
-        if not finite.all():
-            first = int((~finite).nonzero()[0])
-            raise RolloutDiverged(
-                f"rollout produced NaN/Inf states first at step {first} of {horizon} "
-                f"({int((~torch.isfinite(states[first])).any(-1).sum())} of {num_samples} samples)"
-            )
+        first = int((~finite).nonzero()[0])
+        raise RolloutDiverged(
+            f"rollout produced NaN/Inf states first at step {first} of {horizon} "
+            f"({int((~torch.isfinite(states[first])).any(-1).sum())} of {num_samples} samples)"
+        )
     log_uc = log_density(controls, noise_tril)
     if deterministic:  # π̃ = N(μ, Σ_ε): the total control minus the mean is the noise
         log_pi = log_density(noise, noise_tril)
