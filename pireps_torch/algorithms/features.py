@@ -5,6 +5,11 @@ from __future__ import annotations
 import torch
 
 
+def num_quadratic_features(n: int) -> int:
+    """How many features `quadratic_features` makes of n states: n + n(n+1)/2."""
+    return n + n * (n + 1) // 2
+
+
 def quadratic_features(x: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
     """All linear and quadratic monomials of the state.
 
@@ -18,7 +23,7 @@ def quadratic_features(x: torch.Tensor, *, out: torch.Tensor | None = None) -> t
         φ(x) = [x_1 … x_n, x_i x_j for i ≤ j], shape (..., n + n(n+1)/2).
     """
     n = x.shape[-1]
-    shape = (*x.shape[:-1], n + n * (n + 1) // 2)
+    shape = (*x.shape[:-1], num_quadratic_features(n))
     if out is None:
         phi = x.new_empty(shape)
     elif (

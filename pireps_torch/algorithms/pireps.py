@@ -15,7 +15,7 @@ import torch
 
 from pireps_torch.algorithms.base import AlgorithmDefaults
 from pireps_torch.algorithms.dual import SOLVERS, DualSolution, Workspace, solve_dual
-from pireps_torch.algorithms.features import quadratic_features
+from pireps_torch.algorithms.features import num_quadratic_features, quadratic_features
 from pireps_torch.algorithms.values import path_values
 from pireps_torch.distributed import (
     LOCAL,
@@ -179,8 +179,7 @@ class PIREPS(AlgorithmDefaults):
         # step 3).
         features = None
         if self.use_features:  # written into the workspace: `solve_dual` centres them there
-            n = states.shape[-1]
-            shape = (*states.shape[:-1], n + n * (n + 1) // 2)
+            shape = (*states.shape[:-1], num_quadratic_features(states.shape[-1]))
             buffer = self._dual_workspace.empty("features", shape, states)
             features = quadratic_features(states, out=buffer)
         solution = solve_dual(

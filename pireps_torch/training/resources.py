@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from pireps_torch.algorithms.features import num_quadratic_features
 from pireps_torch.validation import ConfigError
 
 LOCK_NAME = ".lock"
@@ -39,7 +40,7 @@ def iteration_bytes(*, task: Any, policy: Any, num_samples: int) -> int:
     of one step are freed before the next.
     """
     n, m, horizon = task.state_dim, task.action_dim, task.horizon
-    features = n * (n + 3) // 2 + 1
+    features = num_quadratic_features(n) + 1
     per_step = n + 3 * m + 2 + 2 * features + 2 * (n + 1 + m)
     itemsize = torch.empty((), dtype=task.noise_cov.dtype).element_size()
     return int(SLACK * (horizon + 1) * num_samples * per_step * itemsize)
