@@ -19,6 +19,15 @@ another at every op, on cores that other processes hold, make the run several ti
 
 and an integer ``threads`` overrides all of them. `apply_threads` sets torch's intra-op and
 inter-op threads to the choice and logs it once, with the sources that limited it.
+
+Where ``auto`` chooses one intra-op thread (the default N = 800) and the process was given
+more CPUs (all but the load and the size above), the choice adds up to `MAX_HELPERS` helper
+threads (`split_batch`): the dual's Gram products (`objective.moments`), the largest ops of
+an iteration at small N, are split by problem between the caller and them. Unlike a second
+intra-op thread, a helper does not spin at a barrier after every op: the caller blocks
+until the helpers' shares are done, so on a busy machine a descheduled helper delays one
+product, not every op, and every problem's product is computed as on one thread (the
+results are the same bits with and without helpers).
 """
 
 from __future__ import annotations
@@ -26,7 +35,8 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +54,9 @@ AUTO = "auto"
 # N = 800, where an op lasts microseconds and every op waits for a thread that was descheduled,
 # and less at large N, where ops are long (docs/performance.md, "How to use a machine").
 SAMPLES_PER_THREAD = 20_000
+# At most this many helper threads beside the caller (`split_batch`): the 70 step problems of
+# a default iteration in four shares of 17–18 leave little to gain from more.
+MAX_HELPERS = 3
 
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 PROC_CGROUP = Path("/proc/self/cgroup")
@@ -163,6 +176,8 @@ class ThreadChoice:
         limits: every source read, as ``name → the threads it allows``.
         limited_by: the sources that set ``threads`` (those at the minimum), or
             ``('threads setting',)`` for an override.
+        helpers: helper threads for `split_batch` (module docstring); 0 unless ``auto``
+            chose one intra-op thread for the batch size alone with more CPUs free.
     """
 
     threads: int
@@ -170,10 +185,14 @@ class ThreadChoice:
     requested: int | str
     limits: dict[str, int] = field(default_factory=dict)
     limited_by: tuple[str, ...] = ()
+    helpers: int = 0
 
     def describe(self) -> str:
         """One line for the log."""
         head = f"math threads: {self.threads} intra-op, {self.interop} inter-op"
+        if self.helpers:
+            plural = "s" if self.helpers > 1 else ""
+            head += f", {self.helpers} helper{plural} for the dual's Gram products"
         if self.requested != AUTO:
             usable = self.limits.get("CPUs usable")
             over = (
@@ -256,6 +275,7 @@ def choose_threads(
     if local is not None and local > 1:
         limits[f"torchrun LOCAL_WORLD_SIZE={local}"] = max(cpus // local, 1)
     limits.update(_launcher_limits(launcher, cpus))
+    given = min(limits.values())  # the CPUs the process may use and the job was given
     load = load_average()
     if load is not None:
         free = machine_cpus() - load
@@ -270,7 +290,13 @@ def choose_threads(
         return ThreadChoice(requested, requested, requested, usable, ("threads setting",))
     threads = min(limits.values())
     limited_by = tuple(name for name, n in limits.items() if n == threads)
-    return ThreadChoice(threads, threads, AUTO, limits, limited_by)
+    # One intra-op thread, and more CPUs given: helpers for the Gram products (with two or
+    # more intra-op threads the products are split over those already). The load does not
+    # limit them: a helper that the load deschedules costs little (the caller's core runs its
+    # share once the caller waits), where a second intra-op thread costs 3× and more
+    # (docs/performance.md, "Helper threads for the dual").
+    helpers = min(given - 1, MAX_HELPERS) if threads == 1 else 0
+    return ThreadChoice(threads, threads, AUTO, limits, limited_by, helpers)
 
 
 _applied: dict[str, Any] = {"logged": None, "interop": None}
@@ -291,6 +317,7 @@ def apply_threads(
     """
     choice = choose_threads(requested, num_samples=num_samples, launcher=launcher, environ=environ)
     torch.set_num_threads(choice.threads)
+    set_helper_threads(choice.helpers)
     if _applied["interop"] is None:
         try:
             torch.set_num_interop_threads(choice.interop)
@@ -299,13 +326,104 @@ def apply_threads(
             _applied["interop"] = torch.get_num_interop_threads()
     if _applied["interop"] != choice.interop:
         choice = ThreadChoice(
-            choice.threads, _applied["interop"], choice.requested, choice.limits, choice.limited_by
+            choice.threads,
+            _applied["interop"],
+            choice.requested,
+            choice.limits,
+            choice.limited_by,
+            choice.helpers,
         )
     line = choice.describe()
     if line != _applied["logged"]:
         log.info(line)
         _applied["logged"] = line
     return choice
+
+
+# ----------------------------------------------------------------------------- helpers
+
+# Below this many values (problems × columns × samples) a product is not split: handing a
+# share to a helper and waiting for it costs 0.1-0.2 ms on a 2-core VM, and a default
+# iteration's Gram products (16 columns, 800 samples) gained from 24 problems on (1.14×;
+# 1.0× at 16, 0.8× at 8; 1.3-1.5× at 35-70).
+MIN_SPLIT_VALUES = 2**18
+
+_helpers: dict[str, Any] = {"count": 0, "pool": None, "pid": None}
+
+
+def set_helper_threads(count: int) -> None:
+    """Let `split_batch` use ``count`` helper threads (0: none, the default).
+
+    `apply_threads` sets it from its choice; library code that never calls it runs on the
+    caller's thread alone. The threads are started on first use (and again in a forked
+    child, which inherits none).
+
+    Raises:
+        ValueError: ``count`` is not an integer >= 0.
+    """
+    if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+        raise ValueError(f"helper threads must be an integer >= 0, got {count!r}")
+    if count == _helpers["count"]:
+        return
+    pool = _helpers["pool"]
+    if pool is not None and _helpers["pid"] == os.getpid():
+        pool.shutdown(wait=True)
+    _helpers.update(count=count, pool=None, pid=None)
+
+
+def helper_threads() -> int:
+    """The helper threads `split_batch` uses (`set_helper_threads`)."""
+    return _helpers["count"]
+
+
+def _pool(count: int) -> ThreadPoolExecutor:
+    if _helpers["pool"] is None or _helpers["pid"] != os.getpid():
+        pool = ThreadPoolExecutor(max_workers=count, thread_name_prefix="pireps-helper")
+        _helpers.update(pool=pool, pid=os.getpid())
+    return _helpers["pool"]
+
+
+def split_batch(fn: Callable[[slice], None], batch: int, values: int) -> None:
+    """``fn(rows)`` over the rows 0 … batch − 1, in shares between the caller and the helper
+    threads where there are any and the work pays for it, else as ``fn(slice(0, batch))``.
+
+    ``fn`` must write each row's results where no other share writes (e.g. into ``out=``
+    slices of one buffer) and compute each row as it would in one call. Autograd's and
+    inference mode's settings are the caller's in every share. Returns when every share is
+    done; an error in one is raised after all have finished.
+
+    Args:
+        fn: takes a slice of the rows.
+        batch: the rows.
+        values: the size of the work (the values ``fn`` reads), against `MIN_SPLIT_VALUES`.
+    """
+    shares = min(_helpers["count"] + 1, batch)
+    if shares < 2 or values < MIN_SPLIT_VALUES:
+        fn(slice(0, batch))
+        return
+    grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+
+    def share(rows: slice) -> None:
+        with torch.inference_mode(inference), torch.set_grad_enabled(grad):
+            fn(rows)
+
+    bounds = [batch * i // shares for i in range(shares + 1)]
+    pool = _pool(_helpers["count"])
+    pending, mine = [], [slice(bounds[0], bounds[1])]
+    for i in range(1, shares):
+        rows = slice(bounds[i], bounds[i + 1])
+        try:
+            pending.append(pool.submit(share, rows))
+        except RuntimeError:  # the interpreter is shutting down: it starts no threads
+            mine.append(rows)
+    try:
+        for rows in mine:
+            fn(rows)
+    finally:
+        errors = [f.exception() for f in pending]  # waits for every share
+    for error in errors:
+        if error is not None:
+            raise error
 
 
 def config_samples(config: Mapping[str, Any]) -> int | None:

@@ -15,6 +15,7 @@ from helpers import compose_config
 from pireps_torch import threads
 from pireps_torch.cli import build
 from pireps_torch.threads import (
+    MAX_HELPERS,
     SAMPLES_PER_THREAD,
     algorithm_samples,
     apply_threads,
@@ -22,6 +23,9 @@ from pireps_torch.threads import (
     check_threads,
     choose_threads,
     config_samples,
+    helper_threads,
+    set_helper_threads,
+    split_batch,
 )
 from pireps_torch.validation import ConfigError
 
@@ -46,10 +50,12 @@ def machine(monkeypatch):
 
 @pytest.fixture
 def torch_threads():
-    """Restore torch's intra-op threads after a test that applies a choice."""
+    """Restore torch's intra-op threads, and no helper threads, after a test that applies a
+    choice."""
     before = torch.get_num_threads()
     yield
     torch.set_num_threads(before)
+    set_helper_threads(0)
 
 
 BIG = 1000 * SAMPLES_PER_THREAD  # a batch that would pay for any number of threads
@@ -202,6 +208,73 @@ def test_apply_sets_torch_and_logs_each_decision_once(machine, torch_threads, ca
     assert lines[0].startswith("math threads: 1 intra-op")
     assert "limited by N = 800 → 1; also CPU affinity → 4" in lines[0]
     assert "(threads=3 set)" in lines[1]
+
+
+def test_one_thread_runs_get_helpers_from_the_cpus_they_were_given(machine):
+    """Helpers (for the dual's Gram products) where auto chooses one intra-op thread: as many
+    as the CPUs given allow beside it, up to MAX_HELPERS; the load does not limit them."""
+    assert choose_threads(num_samples=800, environ={}).helpers == MAX_HELPERS
+    machine(cpus=2)
+    choice = choose_threads(num_samples=800, environ={})
+    assert (choice.threads, choice.helpers) == (1, 1)
+    assert choice.describe().startswith(
+        "math threads: 1 intra-op, 1 inter-op, 1 helper for the dual's Gram products"
+    )
+    machine(cpus=2, load=6.0)  # a busy machine: one intra-op thread, the helper all the same
+    assert choose_threads(num_samples=BIG, environ={}).helpers == 1
+    machine(cpus=1)
+    assert choose_threads(num_samples=800, environ={}).helpers == 0
+    machine(cpus=16)
+    assert choose_threads(num_samples=BIG, environ={}).helpers == 0  # 16 intra-op threads
+    for environ in ({"LOCAL_WORLD_SIZE": "16"}, {"OMP_NUM_THREADS": "1"}):
+        assert choose_threads(num_samples=800, environ=environ).helpers == 0  # one CPU given
+    assert choose_threads(num_samples=800, environ={"OMP_NUM_THREADS": "2"}).helpers == 1
+    joblib = {"_target_": "hydra_plugins.hydra_joblib_launcher.X", "n_jobs": 8}  # 2 CPUs a job
+    assert choose_threads(num_samples=800, launcher=joblib, environ={}).helpers == 1
+    assert choose_threads(1, num_samples=800, environ={}).helpers == 0  # an override: none
+
+
+def test_apply_sets_the_helper_threads(machine, torch_threads):
+    machine(cpus=3)
+    apply_threads(num_samples=800, environ={})
+    assert helper_threads() == 2
+    apply_threads(1, environ={})
+    assert helper_threads() == 0
+
+
+def test_split_batch_gives_every_row_once_and_waits_for_every_share(monkeypatch):
+    monkeypatch.setattr(threads, "MIN_SPLIT_VALUES", 100)
+    seen: list[tuple[int, int, bool, bool]] = []
+
+    def record(rows: slice) -> None:
+        mode = (torch.is_grad_enabled(), torch.is_inference_mode_enabled())
+        seen.append((rows.start, rows.stop, *mode))
+
+    try:
+        set_helper_threads(2)
+        with torch.inference_mode():
+            split_batch(record, 10, values=100)
+        assert sorted(seen) == [(0, 3, False, True), (3, 6, False, True), (6, 10, False, True)]
+        seen.clear()
+        split_batch(record, 10, values=99)  # too little work to hand out
+        split_batch(record, 1, values=10**6)  # one row
+        assert seen == [(0, 10, True, False), (0, 1, True, False)]
+
+        def fail_late(rows: slice) -> None:
+            if rows.start > 0:
+                raise ValueError(f"share {rows.start}")
+            seen.append((rows.start, rows.stop, True, True))
+
+        seen.clear()
+        with pytest.raises(ValueError, match="share"):
+            split_batch(fail_late, 10, values=100)
+        assert seen == [(0, 3, True, True)]
+    finally:
+        set_helper_threads(0)
+    assert helper_threads() == 0
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="helper threads must be an integer >= 0"):
+            set_helper_threads(bad)
 
 
 def _cgroup(tmp_path: Path, proc: str, files: dict[str, str]) -> float | None:
