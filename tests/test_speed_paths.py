@@ -11,6 +11,7 @@ import sys
 import pytest
 import torch
 
+from pireps_torch import threads
 from pireps_torch.algorithms import PIREPS
 from pireps_torch.algorithms.dual import Workspace, blocks, objective, solve_dual
 from pireps_torch.algorithms.features import state_features
@@ -288,6 +289,35 @@ def test_tiled_gram_equals_the_one_product(num):
         torch.full((batch + 1, num), math.nan, dtype=torch.float64),
     )
     assert torch.equal(into, logits)
+
+
+@pytest.mark.parametrize("count", [1, 2, 3])
+def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypatch, count):
+    """With helper threads `moments` splits its products by problem (`threads.split_batch`):
+    every problem's Gram matrix, and so every weight and iteration count of `solve_dual`, is
+    the same bits as on the caller's thread alone."""
+    monkeypatch.setattr(threads, "MIN_SPLIT_VALUES", 0)  # split even the small products
+    g = torch.Generator().manual_seed(count)
+    try:
+        for batch, width, num in [(70, 16, 800), (7, 5, 801), (2, 3, 10), (1, 4, 50)]:
+            columns = torch.randn(batch, width, num, generator=g, dtype=torch.float64)
+            z = 3 * torch.randn(batch, num, generator=g, dtype=torch.float64)
+            threads.set_helper_threads(0)
+            alone = objective.moments(columns, z)
+            threads.set_helper_threads(count)
+            split = objective.moments(columns, z)
+            assert torch.equal(split[0], alone[0]) and torch.equal(split[1], alone[1])
+        values = torch.randn(9, 700, generator=g, dtype=torch.float64)
+        features = torch.randn(9, 700, 3, generator=g, dtype=torch.float64)
+        values += 2 * features[..., 0] - features[..., 1] ** 2
+        threads.set_helper_threads(0)
+        alone = solve_dual(values, features, kl_bound=0.5)
+        threads.set_helper_threads(count)
+        split = solve_dual(values, features, kl_bound=0.5)
+    finally:
+        threads.set_helper_threads(0)
+    assert torch.equal(split.weights, alone.weights)
+    assert torch.equal(split.iterations, alone.iterations)
 
 
 def test_a_kept_workspace_reuses_its_memory_and_changes_no_result():

@@ -24,6 +24,7 @@ import torch
 
 from pireps_torch.algorithms.dual.problem import Problem, _amax
 from pireps_torch.distributed import LOCAL, SampleGroup
+from pireps_torch.threads import split_batch
 
 
 def logits(
@@ -91,19 +92,29 @@ def moments(
     columns (at least `tile_shape`) and for e^(z − m) (at least (B, N)): at large N a fresh
     tensor per iteration costs more in page faults than the arithmetic (the allocator
     returns large blocks to the system when they are freed).
+
+    Up to TILE_SAMPLES samples the products are split by problem between this thread and
+    the run's helper threads where it has any (`pireps_torch.threads.split_batch`; each
+    problem's product is the same bits either way).
     """
     batch, width, num = columns.shape
     top = group.max(_amax(z))
-    if exp_out is None:
-        e = torch.exp(z - top[:, None])
-    else:
-        e = torch.sub(z, top[:, None], out=exp_out[:batch]).exp_()
+    e = (torch.empty_like(z) if exp_out is None else exp_out)[:batch]
     problems, _, samples = tile_shape(batch, width, num)
     if out is None:
         out = columns.new_empty(problems, width, samples)
     if num <= TILE_SAMPLES:
-        gram = torch.mul(columns, e[:, None, :], out=out[:batch]) @ columns.transpose(-1, -2)
+        gram = columns.new_empty(batch, width, width)
+
+        def weighted_gram(rows: slice) -> None:
+            torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
+            scaled = torch.mul(columns[rows], e[rows, None, :], out=out[rows])
+            torch.bmm(scaled, columns[rows].transpose(-1, -2), out=gram[rows])
+
+        # by problem, between this thread and the helpers when there are any (the same bits)
+        split_batch(weighted_gram, batch, columns.numel())
     else:
+        torch.sub(z, top[:, None], out=e).exp_()
         gram = columns.new_zeros(batch, width, width)
         for first in range(0, batch, problems):
             rows = slice(first, min(first + problems, batch))
