@@ -79,7 +79,8 @@ def train(
     Returns:
         The run's summary, as in metrics.json: ``status``, ``final`` (the last evaluation's
         ``eval/…`` figures), ``wall_time_s``, ``math_threads`` (torch's intra-op threads,
-        on which bitwise reproducibility depends), ``output_dir``, ``history`` excluded.
+        on which bitwise reproducibility depends), ``helper_threads`` (those of the dual's
+        Gram products, which change no result), ``output_dir``, ``history`` excluded.
 
     Raises:
         TrainingFailed: a numerical fault stopped the run; the last good checkpoint is kept.

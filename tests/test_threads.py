@@ -331,4 +331,6 @@ def test_the_run_summary_records_the_threads_it_computed_with(tmp_path, torch_th
         task, policy, algorithm, iterations=1, eval_samples=16, output_dir=tmp_path, threads=1
     )
     assert summary["math_threads"] == 1 == torch.get_num_threads()
-    assert json.loads((tmp_path / "metrics.json").read_text())["math_threads"] == 1
+    assert summary["helper_threads"] == 0  # an integer setting: no helpers
+    written = json.loads((tmp_path / "metrics.json").read_text())
+    assert (written["math_threads"], written["helper_threads"]) == (1, 0)

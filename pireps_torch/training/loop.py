@@ -48,6 +48,7 @@ from pireps_torch.launch import launch_environment
 from pireps_torch.logger import RunLogger
 from pireps_torch.policies.base import Policy, check_fit_accepts_group
 from pireps_torch.tasks.base import Task
+from pireps_torch.threads import helper_threads
 from pireps_torch.training import persistence
 from pireps_torch.training.averaging import PolicyAverage, check_average_from
 from pireps_torch.training.callbacks import (
@@ -308,8 +309,10 @@ class Trainer:
             "checkpoint_iteration": state.checkpoint_iteration,
             "resumed_from": state.resumed_from,
             # What the run computed with: results are bit-for-bit reproducible at a given
-            # count only (reductions split over threads add in another order).
+            # count only (reductions split over threads add in another order). Helper
+            # threads change no result (`pireps_torch.threads.split_batch`).
             "math_threads": torch.get_num_threads(),
+            "helper_threads": helper_threads(),
         }
         try:
             self._hook(callbacks, "on_training_start")
