@@ -343,9 +343,9 @@ def apply_threads(
 # ----------------------------------------------------------------------------- helpers
 
 # Below this many values (problems × columns × samples) a product is not split: handing a
-# share to a helper and waiting for it costs 0.1-0.2 ms on a 2-core VM, and a default
-# iteration's Gram products (16 columns, 800 samples) gained from 24 problems on (1.14×;
-# 1.0× at 16, 0.8× at 8; 1.3-1.5× at 35-70).
+# share to a helper and waiting for it costs 0.1-0.2 ms on a 2-core VM. A default
+# iteration's Gram products (16 columns, 800 samples) gained 1.1-1.6× from 24 problems on
+# and lost at 8 and 16 (0.8-1.0×; docs/performance.md, "Helper threads for the dual").
 MIN_SPLIT_VALUES = 2**18
 
 _helpers: dict[str, Any] = {"count": 0, "pool": None, "pid": None}
