@@ -383,42 +383,55 @@ def _pool(count: int) -> ThreadPoolExecutor:
     return _helpers["pool"]
 
 
-def split_batch(fn: Callable[[slice], None], batch: int, values: int) -> None:
-    """``fn(rows)`` over the rows 0 … batch − 1, in shares between the caller and the helper
-    threads where there are any and the work pays for it, else as ``fn(slice(0, batch))``.
+def split_batch(
+    fn: Callable[[slice, int], None],
+    batch: int,
+    values: int,
+    *,
+    max_shares: int | None = None,
+    min_rows: int = 1,
+) -> None:
+    """``fn(rows, share)`` over the rows 0 … batch − 1, in shares between the caller
+    (``share`` 0) and the helper threads (1, 2, …) where there are any and the work pays for
+    it, else as ``fn(slice(0, batch), 0)``.
 
     ``fn`` must write each row's results where no other share writes (e.g. into ``out=``
-    slices of one buffer) and compute each row as it would in one call. Autograd's and
-    inference mode's settings are the caller's in every share. Returns when every share is
-    done; an error in one is raised after all have finished.
+    slices of one buffer, or a scratch buffer of its ``share``'s own) and compute each row
+    as it would in one call. Autograd's and inference mode's settings are the caller's in
+    every share. Returns when every share is done; an error in one is raised after all have
+    finished.
 
     Args:
-        fn: takes a slice of the rows.
+        fn: takes a slice of the rows and the share's index.
         batch: the rows.
         values: the size of the work (the values ``fn`` reads), against `MIN_SPLIT_VALUES`.
+        max_shares: at most this many shares (e.g. the scratch buffers ``fn`` has).
+        min_rows: at least this many rows in every share.
     """
-    shares = min(_helpers["count"] + 1, batch)
+    shares = min(_helpers["count"] + 1, batch // max(min_rows, 1))
+    if max_shares is not None:
+        shares = min(shares, max_shares)
     if shares < 2 or values < MIN_SPLIT_VALUES:
-        fn(slice(0, batch))
+        fn(slice(0, batch), 0)
         return
     grad, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
 
-    def share(rows: slice) -> None:
+    def helper(rows: slice, index: int) -> None:
         with torch.inference_mode(inference), torch.set_grad_enabled(grad):
-            fn(rows)
+            fn(rows, index)
 
     bounds = [batch * i // shares for i in range(shares + 1)]
     pool = _pool(_helpers["count"])
-    pending, mine = [], [slice(bounds[0], bounds[1])]
+    pending, mine = [], [(slice(bounds[0], bounds[1]), 0)]
     for i in range(1, shares):
         rows = slice(bounds[i], bounds[i + 1])
         try:
-            pending.append(pool.submit(share, rows))
+            pending.append(pool.submit(helper, rows, i))
         except RuntimeError:  # the interpreter is shutting down: it starts no threads
-            mine.append(rows)
+            mine.append((rows, i))
     try:
-        for rows in mine:
-            fn(rows)
+        for rows, index in mine:
+            fn(rows, index)
     finally:
         errors = [f.exception() for f in pending]  # waits for every share
     for error in errors:

@@ -293,20 +293,30 @@ def test_tiled_gram_equals_the_one_product(num):
 
 @pytest.mark.parametrize("count", [1, 2, 3])
 def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypatch, count):
-    """With helper threads `moments` splits its products by problem (`threads.split_batch`):
-    every problem's Gram matrix, and so every weight and iteration count of `solve_dual`, is
-    the same bits as on the caller's thread alone."""
+    """With helper threads `moments` splits its products by problem (`threads.split_batch`),
+    in tiles of samples above TILE_SAMPLES: every problem's Gram matrix, and so every weight
+    and iteration count of `solve_dual`, is the same bits as on the caller's thread alone."""
     monkeypatch.setattr(threads, "MIN_SPLIT_VALUES", 0)  # split even the small products
     g = torch.Generator().manual_seed(count)
+    tiled = objective.TILE_SAMPLES + 905  # tiles of samples, the last one partial
     try:
-        for batch, width, num in [(70, 16, 800), (7, 5, 801), (2, 3, 10), (1, 4, 50)]:
+        # shares of 1 problem would round differently (another path in torch): none is made
+        shapes = [(70, 16, 800), (7, 16, 801), (3, 29, 2000), (2, 16, 800), (1, 4, 50)]
+        # tiles of 3 problems (TILE_VALUES // (17 · TILE_SAMPLES)), the last one partial
+        shapes += [(10, 17, tiled), (2, 17, tiled)]
+        for batch, width, num in shapes:
             columns = torch.randn(batch, width, num, generator=g, dtype=torch.float64)
             z = 3 * torch.randn(batch, num, generator=g, dtype=torch.float64)
             threads.set_helper_threads(0)
             alone = objective.moments(columns, z)
             threads.set_helper_threads(count)
-            split = objective.moments(columns, z)
-            assert torch.equal(split[0], alone[0]) and torch.equal(split[1], alone[1])
+            # above TILE_SAMPLES a tile for each thread (one tile: no split)
+            for shares in (1, count + 1):
+                out = torch.full(
+                    objective.tile_shape(batch, width, num, shares), math.nan, dtype=torch.float64
+                )
+                split = objective.moments(columns, z, out=out)
+                assert torch.equal(split[0], alone[0]) and torch.equal(split[1], alone[1])
         values = torch.randn(9, 700, generator=g, dtype=torch.float64)
         features = torch.randn(9, 700, 3, generator=g, dtype=torch.float64)
         values += 2 * features[..., 0] - features[..., 1] ** 2

@@ -244,31 +244,41 @@ def test_apply_sets_the_helper_threads(machine, torch_threads):
 
 def test_split_batch_gives_every_row_once_and_waits_for_every_share(monkeypatch):
     monkeypatch.setattr(threads, "MIN_SPLIT_VALUES", 100)
-    seen: list[tuple[int, int, bool, bool]] = []
+    seen: list[tuple[int, int, int, bool, bool]] = []
 
-    def record(rows: slice) -> None:
+    def record(rows: slice, share: int) -> None:
         mode = (torch.is_grad_enabled(), torch.is_inference_mode_enabled())
-        seen.append((rows.start, rows.stop, *mode))
+        seen.append((rows.start, rows.stop, share, *mode))
 
     try:
         set_helper_threads(2)
         with torch.inference_mode():
             split_batch(record, 10, values=100)
-        assert sorted(seen) == [(0, 3, False, True), (3, 6, False, True), (6, 10, False, True)]
+        assert sorted(seen) == [
+            (0, 3, 0, False, True),
+            (3, 6, 1, False, True),
+            (6, 10, 2, False, True),
+        ]
+        seen.clear()
+        split_batch(record, 10, values=100, max_shares=2)  # e.g. two scratch buffers
+        assert sorted(seen) == [(0, 5, 0, True, False), (5, 10, 1, True, False)]
+        seen.clear()
+        split_batch(record, 5, values=100, min_rows=2)  # two shares of at least two rows
+        assert sorted(seen) == [(0, 2, 0, True, False), (2, 5, 1, True, False)]
         seen.clear()
         split_batch(record, 10, values=99)  # too little work to hand out
         split_batch(record, 1, values=10**6)  # one row
-        assert seen == [(0, 10, True, False), (0, 1, True, False)]
+        assert seen == [(0, 10, 0, True, False), (0, 1, 0, True, False)]
 
-        def fail_late(rows: slice) -> None:
-            if rows.start > 0:
-                raise ValueError(f"share {rows.start}")
-            seen.append((rows.start, rows.stop, True, True))
+        def fail_late(rows: slice, share: int) -> None:
+            if share > 0:
+                raise ValueError(f"share {share}")
+            seen.append((rows.start, rows.stop, share, True, True))
 
         seen.clear()
         with pytest.raises(ValueError, match="share"):
             split_batch(fail_late, 10, values=100)
-        assert seen == [(0, 3, True, True)]
+        assert seen == [(0, 3, 0, True, True)]
     finally:
         set_helper_threads(0)
     assert helper_threads() == 0

@@ -30,6 +30,7 @@ from pireps_torch.algorithms.dual.objective import (
 )
 from pireps_torch.algorithms.dual.problem import BETA_MAX, Problem, Workspace, empty
 from pireps_torch.distributed import SampleGroup
+from pireps_torch.threads import helper_threads
 
 # The largest change of the log-temperature β in one Newton step (a factor e^0.5 in η): far
 # from the solution the quadratic model in β is poor (the weights change exponentially with
@@ -123,7 +124,8 @@ def solve_newton(
     damping = p.phi.new_full((batch,), 1e-4)
     # Buffers for the weighted columns, the logits and their exponentials, reused by every
     # iteration (`moments`).
-    buffer = empty(workspace, "weighted", tile_shape(*design.shape), design)
+    shares = helper_threads() + 1  # a tile for each thread that sums the Gram matrices
+    buffer = empty(workspace, "weighted", tile_shape(*design.shape, shares), design)
     logits_buffer, exp_buffer = empty(workspace, "logits", (2, batch, design.shape[-1]), design)
 
     z = column_logits(design, theta / nu[:, None], nu, logits_buffer)

@@ -67,12 +67,14 @@ TILE_SAMPLES = 4096
 TILE_VALUES = 2**18
 
 
-def tile_shape(batch: int, width: int, num: int) -> tuple[int, int, int]:
+def tile_shape(batch: int, width: int, num: int, shares: int = 1) -> tuple[int, int, int]:
     """The shape (problems, width, samples) of `moments`' buffer for the weighted columns
-    of B = ``batch`` problems of ``num`` samples and ``width`` design columns."""
+    of B = ``batch`` problems of ``num`` samples and ``width`` design columns, with a tile
+    for each of ``shares`` threads (`pireps_torch.threads.split_batch`)."""
     if num <= TILE_SAMPLES:
         return batch, width, num
-    return min(batch, max(1, TILE_VALUES // (width * TILE_SAMPLES))), width, TILE_SAMPLES
+    problems = min(batch, max(1, TILE_VALUES // (width * TILE_SAMPLES)))
+    return problems * max(shares, 1), width, TILE_SAMPLES
 
 
 def moments(
@@ -93,9 +95,12 @@ def moments(
     tensor per iteration costs more in page faults than the arithmetic (the allocator
     returns large blocks to the system when they are freed).
 
-    Up to TILE_SAMPLES samples the products are split by problem between this thread and
-    the run's helper threads where it has any (`pireps_torch.threads.split_batch`; each
-    problem's product is the same bits either way).
+    The products are split by problem between this thread and the run's helper threads
+    where it has any (`pireps_torch.threads.split_batch`), so that each problem's product is
+    the same bits either way: in shares of at least two problems (torch computes a batch of
+    one matrix by another path, which rounds differently), and above TILE_SAMPLES samples in
+    whole groups of a tile's problems, each thread with a tile of its own in ``out``
+    (`tile_shape` with ``shares``; as many threads share the work as it holds tiles).
     """
     batch, width, num = columns.shape
     top = group.max(_amax(z))
@@ -106,25 +111,33 @@ def moments(
     if num <= TILE_SAMPLES:
         gram = columns.new_empty(batch, width, width)
 
-        def weighted_gram(rows: slice) -> None:
+        def weighted_gram(rows: slice, share: int) -> None:
             torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
             scaled = torch.mul(columns[rows], e[rows, None, :], out=out[rows])
             torch.bmm(scaled, columns[rows].transpose(-1, -2), out=gram[rows])
 
-        # by problem, between this thread and the helpers when there are any (the same bits)
-        split_batch(weighted_gram, batch, columns.numel())
+        split_batch(weighted_gram, batch, columns.numel(), min_rows=2)
     else:
-        torch.sub(z, top[:, None], out=e).exp_()
         gram = columns.new_zeros(batch, width, width)
-        for first in range(0, batch, problems):
-            rows = slice(first, min(first + problems, batch))
-            for start in range(0, num, samples):
-                cols = slice(start, min(start + samples, num))
-                tile = columns[rows, :, cols]
-                scaled = torch.mul(
-                    tile, e[rows, None, cols], out=out[: tile.shape[0], :, : tile.shape[-1]]
-                )
-                gram[rows].baddbmm_(scaled, tile.transpose(-1, -2))
+
+        def tiled_gram(groups: slice, share: int) -> None:
+            rows = slice(groups.start * problems, min(groups.stop * problems, batch))
+            torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
+            own = out[share * problems : (share + 1) * problems]  # this thread's tile
+            for first in range(rows.start, rows.stop, problems):
+                group_rows = slice(first, min(first + problems, rows.stop))
+                for start in range(0, num, samples):
+                    cols = slice(start, min(start + samples, num))
+                    tile = columns[group_rows, :, cols]
+                    scaled = torch.mul(
+                        tile,
+                        e[group_rows, None, cols],
+                        out=own[: tile.shape[0], :, : tile.shape[-1]],
+                    )
+                    gram[group_rows].baddbmm_(scaled, tile.transpose(-1, -2))
+
+        groups = -(-batch // problems)  # the tiles' groups of problems, as on one thread
+        split_batch(tiled_gram, groups, columns.numel(), max_shares=out.shape[0] // problems)
     if group.size > 1:
         gram = sum_symmetric(gram, group)
     return top, gram
