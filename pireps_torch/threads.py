@@ -24,9 +24,10 @@ Where ``auto`` chooses one intra-op thread (the default N = 800) and the process
 more CPUs (all but the load and the size above), the choice adds up to `MAX_HELPERS` helper
 threads (`split_batch`): the dual's Gram products (`objective.moments`), the largest ops of
 an iteration at small N, are split by problem between the caller and them. Unlike a second
-intra-op thread, a helper does not spin at a barrier after every op: the caller blocks
-until the helpers' shares are done, so on a busy machine a descheduled helper delays one
-product, not every op, and every problem's product is computed as on one thread (the
+intra-op thread, a helper does not spin at a barrier after every op: it sleeps between
+products, a share that no helper has started when the caller is done with its own is taken
+back by the caller, so on a busy machine a descheduled helper costs at most one product's
+wait, not one at every op, and every problem's product is computed as on one thread (the
 results are the same bits with and without helpers).
 """
 
@@ -177,7 +178,7 @@ class ThreadChoice:
         limited_by: the sources that set ``threads`` (those at the minimum), or
             ``('threads setting',)`` for an override.
         helpers: helper threads for `split_batch` (module docstring); 0 unless ``auto``
-            chose one intra-op thread for the batch size alone with more CPUs free.
+            chose one intra-op thread and the process was given more CPUs.
     """
 
     threads: int
@@ -292,8 +293,8 @@ def choose_threads(
     limited_by = tuple(name for name, n in limits.items() if n == threads)
     # One intra-op thread, and more CPUs given: helpers for the Gram products (with two or
     # more intra-op threads the products are split over those already). The load does not
-    # limit them: a helper that the load deschedules costs little (the caller's core runs its
-    # share once the caller waits), where a second intra-op thread costs 3× and more
+    # limit them: a helper that the load keeps off the cores costs little (the caller takes
+    # back a share no helper has started), where a second intra-op thread costs 3× and more
     # (docs/performance.md, "Helper threads for the dual").
     helpers = min(given - 1, MAX_HELPERS) if threads == 1 else 0
     return ThreadChoice(threads, threads, AUTO, limits, limited_by, helpers)
@@ -356,7 +357,9 @@ def set_helper_threads(count: int) -> None:
 
     `apply_threads` sets it from its choice; library code that never calls it runs on the
     caller's thread alone. The threads are started on first use (and again in a forked
-    child, which inherits none).
+    child, which inherits none). They are meant beside one intra-op thread, as
+    `apply_threads` starts them: beside more, each helper's share runs on that many threads
+    as well.
 
     Raises:
         ValueError: ``count`` is not an integer >= 0.
@@ -378,7 +381,11 @@ def helper_threads() -> int:
 
 def _pool(count: int) -> ThreadPoolExecutor:
     if _helpers["pool"] is None or _helpers["pid"] != os.getpid():
-        pool = ThreadPoolExecutor(max_workers=count, thread_name_prefix="pireps-helper")
+        # torch.get_num_threads in each new thread applies torch's thread setting there
+        # before its first op (else MKL's first product in it may use every core).
+        pool = ThreadPoolExecutor(
+            max_workers=count, thread_name_prefix="pireps-helper", initializer=torch.get_num_threads
+        )
         _helpers.update(pool=pool, pid=os.getpid())
     return _helpers["pool"]
 
@@ -398,8 +405,10 @@ def split_batch(
     ``fn`` must write each row's results where no other share writes (e.g. into ``out=``
     slices of one buffer, or a scratch buffer of its ``share``'s own) and compute each row
     as it would in one call. Autograd's and inference mode's settings are the caller's in
-    every share. Returns when every share is done; an error in one is raised after all have
-    finished.
+    every share. A share that no helper has started when the caller is done with its own
+    (a helper the load keeps off the cores) is taken back and done by the caller. Returns
+    when every share is done; an error in one is raised after all have finished (the
+    caller's own first).
 
     Args:
         fn: takes a slice of the rows and the share's index.
@@ -426,14 +435,19 @@ def split_batch(
     for i in range(1, shares):
         rows = slice(bounds[i], bounds[i + 1])
         try:
-            pending.append(pool.submit(helper, rows, i))
+            pending.append((pool.submit(helper, rows, i), rows, i))
         except RuntimeError:  # the interpreter is shutting down: it starts no threads
             mine.append((rows, i))
     try:
         for rows, index in mine:
             fn(rows, index)
+        for future, rows, index in pending:
+            if future.cancel():  # not started yet: the caller does it
+                fn(rows, index)
     finally:
-        errors = [f.exception() for f in pending]  # waits for every share
+        for future, _, _ in pending:
+            future.cancel()  # after an error: what has not started is not needed
+        errors = [f.exception() for f, _, _ in pending if not f.cancelled()]  # waits for all
     for error in errors:
         if error is not None:
             raise error

@@ -18,6 +18,8 @@ import pytest
 import torch
 from hypothesis import HealthCheck, settings
 
+from pireps_torch.threads import set_helper_threads
+
 _COMMON = {"deadline": None, "suppress_health_check": [HealthCheck.too_slow]}
 settings.register_profile("ci", derandomize=True, database=None, max_examples=100, **_COMMON)
 settings.register_profile("wide", derandomize=False, max_examples=2000, print_blob=True, **_COMMON)
@@ -32,3 +34,11 @@ def one_math_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def no_helper_threads_after():
+    """No helper threads left from one test to the next (a run with ``threads=auto`` starts
+    them process-wide, as `torch.set_num_threads` sets torch's threads)."""
+    yield
+    set_helper_threads(0)

@@ -297,6 +297,16 @@ def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypa
     in tiles of samples above TILE_SAMPLES: every problem's Gram matrix, and so every weight
     and iteration count of `solve_dual`, is the same bits as on the caller's thread alone."""
     monkeypatch.setattr(threads, "MIN_SPLIT_VALUES", 0)  # split even the small products
+    used: set[int] = set()  # the shares that ran
+
+    def spy(fn, *args, **kwargs):
+        def recorded(rows, share):
+            used.add(share)
+            fn(rows, share)
+
+        threads.split_batch(recorded, *args, **kwargs)
+
+    monkeypatch.setattr(objective, "split_batch", spy)
     g = torch.Generator().manual_seed(count)
     tiled = objective.TILE_SAMPLES + 905  # tiles of samples, the last one partial
     try:
@@ -315,15 +325,25 @@ def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypa
                 out = torch.full(
                     objective.tile_shape(batch, width, num, shares), math.nan, dtype=torch.float64
                 )
+                used.clear()
                 split = objective.moments(columns, z, out=out)
                 assert torch.equal(split[0], alone[0]) and torch.equal(split[1], alone[1])
+                tiles = out.shape[0] // objective.tile_shape(batch, width, num)[0]
+                groups = -(-batch // objective.tile_shape(batch, width, num)[0])
+                # every thread took a share where there were enough problems and tiles
+                expected = min(count + 1, batch // 2 if num <= objective.TILE_SAMPLES else groups)
+                if num > objective.TILE_SAMPLES:
+                    expected = min(expected, tiles)
+                assert used == set(range(max(expected, 1)))
         values = torch.randn(9, 700, generator=g, dtype=torch.float64)
         features = torch.randn(9, 700, 3, generator=g, dtype=torch.float64)
         values += 2 * features[..., 0] - features[..., 1] ** 2
         threads.set_helper_threads(0)
         alone = solve_dual(values, features, kl_bound=0.5)
         threads.set_helper_threads(count)
+        used.clear()
         split = solve_dual(values, features, kl_bound=0.5)
+        assert used == set(range(count + 1))  # the Newton iterations' products were split
     finally:
         threads.set_helper_threads(0)
     assert torch.equal(split.weights, alone.weights)

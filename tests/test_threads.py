@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -279,6 +281,37 @@ def test_split_batch_gives_every_row_once_and_waits_for_every_share(monkeypatch)
         with pytest.raises(ValueError, match="share"):
             split_batch(fail_late, 10, values=100)
         assert seen == [(0, 3, 0, True, True)]
+
+        # the caller's error is raised once every started share has finished
+        set_helper_threads(1)
+        started, finished = threading.Event(), threading.Event()
+
+        def fail_first(rows: slice, share: int) -> None:
+            if share == 0:
+                assert started.wait(10)  # the helper is inside its share
+                raise RuntimeError("the caller's share")
+            started.set()
+            time.sleep(0.2)
+            finished.set()
+
+        with pytest.raises(RuntimeError, match="the caller's share"):
+            split_batch(fail_first, 10, values=100)
+        assert finished.is_set()
+
+        # a share that no helper has started when the caller is done is done by the caller
+        release = threading.Event()
+        threads._pool(1).submit(release.wait)  # the only helper is busy
+        ran_on: list[tuple[int, str]] = []
+        try:
+            split_batch(
+                lambda rows, share: ran_on.append((share, threading.current_thread().name)),
+                10,
+                values=100,
+            )
+        finally:
+            release.set()
+        caller = threading.current_thread().name
+        assert ran_on == [(0, caller), (1, caller)]
     finally:
         set_helper_threads(0)
     assert helper_threads() == 0
@@ -344,3 +377,22 @@ def test_the_run_summary_records_the_threads_it_computed_with(tmp_path, torch_th
     assert summary["helper_threads"] == 0  # an integer setting: no helpers
     written = json.loads((tmp_path / "metrics.json").read_text())
     assert (written["math_threads"], written["helper_threads"]) == (1, 0)
+
+
+def test_the_run_summary_records_the_helper_threads(tmp_path, machine, torch_threads):
+    import pireps_torch as pt
+    from pireps_torch.tasks.linear_quadratic import double_integrator
+
+    machine(cpus=2)
+    task = double_integrator()
+    policy = pt.LinearGaussianPolicy.for_task(task)
+    summary = pt.train(
+        task,
+        policy,
+        pt.PIREPS(num_samples=32),
+        iterations=1,
+        eval_samples=16,
+        output_dir=tmp_path,
+        threads="auto",
+    )
+    assert (summary["math_threads"], summary["helper_threads"]) == (1, 1)
