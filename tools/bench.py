@@ -52,6 +52,12 @@ Sections (each prints a Markdown table; docs/performance.md collects them):
   as many one-thread runs at once. Sized for about 5 minutes on a quiet 2-core machine.
 - ``crossover``: one iteration at each ``--crossover-samples`` N with 1 thread and with every
   usable CPU, each alone in a fresh process: where a second thread starts to pay.
+- ``helpers``: on one intra-op thread, the dual's Gram products without and with the helper
+  threads that ``threads=auto`` adds (`pireps_torch.threads.split_batch`; as many as the
+  usable CPUs allow, at most 3): `moments` on the default run's (B, 16, 800) shape for B
+  from 8 to 70 (the Newton loop's batch shrinks as problems finish), then `solve_dual` of
+  one double-link iteration at each ``--helpers-samples`` N, whether its weights are the
+  same bits. The two forms alternate in ``--repeats`` × 3 rounds; medians.
 
 - ``distributed``: one step-based PI-REPS iteration, double link, N = 80 000
   (``--distributed-samples``), as P = 2 one-thread processes (a gloo group, the N samples in
@@ -89,7 +95,7 @@ from pathlib import Path
 
 HORIZON = 70
 SECTIONS = ("rollout", "dual", "iteration", "train", "sampler", "scaling", "mujoco", "rbd")
-SECTIONS += ("distributed", "machine", "crossover")  # one run over processes; how to use a machine
+SECTIONS += ("distributed", "machine", "crossover", "helpers")  # processes; using a machine
 
 
 def _preparse() -> argparse.Namespace:
@@ -132,6 +138,9 @@ def _preparse() -> argparse.Namespace:
     )
     parser.add_argument(
         "--crossover-samples", default="800,3200,12800,51200", help="N of the crossover rows"
+    )
+    parser.add_argument(
+        "--helpers-samples", default="800,3000,10000,30000", help="N of the helpers rows"
     )
     parser.add_argument("--machine-child", default=None, help=argparse.SUPPRESS)  # one process
     parser.add_argument(
@@ -1395,6 +1404,90 @@ def bench_crossover(samples: list[int], rounds: int = 2) -> None:
     print()
 
 
+def _alternating(forms: dict[int, object], rounds: int, calls: int) -> dict[int, float]:
+    """Median seconds per call of each form (helper count → a function), the forms taking
+    turns in every round, each with its own helper threads."""
+    from pireps_torch.threads import set_helper_threads
+
+    seconds: dict[int, list[float]] = {h: [] for h in forms}
+    for _ in range(rounds):
+        for helpers, fn in forms.items():
+            set_helper_threads(helpers)
+            fn()  # the helpers started, the buffers warm
+            start = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            seconds[helpers].append((time.perf_counter() - start) / calls)
+    set_helper_threads(0)
+    return {h: statistics.median(v) for h, v in seconds.items()}
+
+
+def _weights_into(weights: dict, key: int, algorithm, batch) -> None:
+    """``weights[key]``: the weights of `PIREPS.weights` for ``batch`` (its kept workspace
+    reused from call to call, as in a run)."""
+    result, _ = algorithm.weights(batch, 1.0, algorithm.init_state())
+    weights[key] = result.weights
+
+
+def bench_helpers(samples: list[int], repeats: int) -> None:
+    """The dual's Gram products on one intra-op thread, without and with helper threads."""
+    from pireps_torch.algorithms.dual import objective
+    from pireps_torch.threads import MAX_HELPERS
+
+    helpers = min(_usable_cpus() - 1, MAX_HELPERS)
+    if helpers < 1:
+        print("## Helper threads: one usable CPU, nothing to compare\n")
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    rounds = 3 * repeats
+    print(
+        f"## Helper threads for the dual's Gram products: one intra-op thread, alone and with "
+        f"{helpers} helper{'s' if helpers > 1 else ''} (the forms alternate; medians of {rounds} "
+        f"rounds; load {_load()} at the start)\n"
+    )
+    print("### `moments`, (B, 16, 800) design columns with kept buffers, ms per call\n")
+    _header(["problems B", "values", "one thread", f"with {helpers}", "gain"])
+    g = torch.Generator().manual_seed(0)
+    full = torch.randn(70, 16, 800, generator=g, dtype=torch.float64)
+    logits = 3 * torch.randn(70, 800, generator=g, dtype=torch.float64)
+    out, exp_out = torch.empty_like(full), torch.empty_like(logits)
+    for batch in (8, 16, 24, 35, 50, 70):
+        columns, z = full[:batch], logits[:batch]
+        call = partial(objective.moments, columns, z, out=out, exp_out=exp_out)
+        times = _alternating({0: call, helpers: call}, rounds, 100)
+        one, split = times[0] * 1e3, times[helpers] * 1e3
+        _row(
+            [
+                str(batch),
+                f"{columns.numel():,}",
+                f"{one:.3f}",
+                f"{split:.3f}",
+                f"{one / split:.2f}×",
+            ]
+        )
+    print()
+    print(
+        "### `solve_dual` of one double-link iteration (`PIREPS.weights`: the 70 step duals "
+        "and their features), seconds\n"
+    )
+    _header(["N", "one thread", f"with {helpers}", "gain", "same weights"])
+    for num in samples:
+        task, policy = _setup(2, "cpu", "float64")
+        batch = rollout(task, policy, num, generator=torch.Generator().manual_seed(1))
+        weights: dict[int, torch.Tensor] = {}
+        forms = {
+            h: partial(_weights_into, weights, h, PIREPS(num_samples=num), batch)
+            for h in (0, helpers)
+        }
+        times = _alternating(forms, rounds, 1)
+        same = "yes" if torch.equal(weights[0], weights[helpers]) else "no"
+        one, split = times[0], times[helpers]
+        _row([f"{num:,}", f"{one:.3f}", f"{split:.3f}", f"{one / split:.2f}×", same])
+    print()
+    torch.set_num_threads(before)
+
+
 # ----------------------------------------------------------------------------- rigid-body arm
 
 
@@ -1784,6 +1877,9 @@ def main() -> None:
         bench_crossover([int(s) for s in ARGS.crossover_samples.split(",")])
     if "distributed" in sections:
         bench_distributed(ARGS.distributed_samples, ARGS.distributed_repeats)
+    if "helpers" in sections and ARGS.device == "cpu":
+        samples = [int(s) for s in ARGS.helpers_samples.split(",")]
+        bench_helpers([s for s in samples if s <= 800] if ARGS.quick else samples, ARGS.repeats)
     print(f"suite: {time.perf_counter() - start:.0f} s; {_machine()}")
 
 
