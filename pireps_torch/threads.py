@@ -56,7 +56,8 @@ AUTO = "auto"
 # and less at large N, where ops are long (docs/performance.md, "How to use a machine").
 SAMPLES_PER_THREAD = 20_000
 # At most this many helper threads beside the caller (`split_batch`): the 70 step problems of
-# a default iteration in four shares of 17–18 leave little to gain from more.
+# a default iteration then go in four shares of 17–18, and smaller shares gain less against
+# the hand-off (0.1-0.2 ms). Measured with one helper only, on 2 cores.
 MAX_HELPERS = 3
 
 CGROUP_ROOT = Path("/sys/fs/cgroup")
