@@ -380,12 +380,15 @@ def helper_threads() -> int:
     return _helpers["count"]
 
 
-def _pool(count: int) -> ThreadPoolExecutor:
+def _pool() -> ThreadPoolExecutor:
+    """The helper threads' pool (`set_helper_threads`), started in this process on first use."""
     if _helpers["pool"] is None or _helpers["pid"] != os.getpid():
         # torch.get_num_threads in each new thread applies torch's thread setting there
         # before its first op (else MKL's first product in it may use every core).
         pool = ThreadPoolExecutor(
-            max_workers=count, thread_name_prefix="pireps-helper", initializer=torch.get_num_threads
+            max_workers=_helpers["count"],
+            thread_name_prefix="pireps-helper",
+            initializer=torch.get_num_threads,
         )
         _helpers.update(pool=pool, pid=os.getpid())
     return _helpers["pool"]
@@ -431,7 +434,7 @@ def split_batch(
             fn(rows, index)
 
     bounds = [batch * i // shares for i in range(shares + 1)]
-    pool = _pool(_helpers["count"])
+    pool = _pool()
     pending, mine = [], [(slice(bounds[0], bounds[1]), 0)]
     for i in range(1, shares):
         rows = slice(bounds[i], bounds[i + 1])

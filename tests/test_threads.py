@@ -300,7 +300,7 @@ def test_split_batch_gives_every_row_once_and_waits_for_every_share(monkeypatch)
 
         # a share that no helper has started when the caller is done is done by the caller
         release = threading.Event()
-        threads._pool(1).submit(release.wait)  # the only helper is busy
+        threads._pool().submit(release.wait)  # the only helper is busy
         ran_on: list[tuple[int, str]] = []
         try:
             split_batch(
