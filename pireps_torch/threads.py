@@ -36,6 +36,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import threading
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -351,6 +352,17 @@ def apply_threads(
 MIN_SPLIT_VALUES = 2**18
 
 _helpers: dict[str, Any] = {"count": 0, "pool": None, "pid": None}
+# Held while the pool is started or replaced: threads of the user's own that solve duals at
+# once then share one pool (else each could start one, and all but the last would leak).
+_helpers_lock = threading.Lock()
+
+
+def _after_fork_in_child() -> None:
+    global _helpers_lock
+    _helpers_lock = threading.Lock()  # another thread of the parent may have held it
+
+
+os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def set_helper_threads(count: int) -> None:
@@ -367,12 +379,13 @@ def set_helper_threads(count: int) -> None:
     """
     if isinstance(count, bool) or not isinstance(count, int) or count < 0:
         raise ValueError(f"helper threads must be an integer >= 0, got {count!r}")
-    if count == _helpers["count"]:
-        return
-    pool = _helpers["pool"]
-    if pool is not None and _helpers["pid"] == os.getpid():
-        pool.shutdown(wait=True)
-    _helpers.update(count=count, pool=None, pid=None)
+    with _helpers_lock:
+        if count == _helpers["count"]:
+            return
+        pool, own = _helpers["pool"], _helpers["pid"] == os.getpid()
+        _helpers.update(count=count, pool=None, pid=None)
+    if pool is not None and own:  # a forked child's copy holds no threads
+        pool.shutdown(wait=True)  # the shares it is running finish first
 
 
 def helper_threads() -> int:
@@ -380,18 +393,22 @@ def helper_threads() -> int:
     return _helpers["count"]
 
 
-def _pool() -> ThreadPoolExecutor:
-    """The helper threads' pool (`set_helper_threads`), started in this process on first use."""
-    if _helpers["pool"] is None or _helpers["pid"] != os.getpid():
-        # torch.get_num_threads in each new thread applies torch's thread setting there
-        # before its first op (else MKL's first product in it may use every core).
-        pool = ThreadPoolExecutor(
-            max_workers=_helpers["count"],
-            thread_name_prefix="pireps-helper",
-            initializer=torch.get_num_threads,
-        )
-        _helpers.update(pool=pool, pid=os.getpid())
-    return _helpers["pool"]
+def _pool() -> ThreadPoolExecutor | None:
+    """The helper threads' pool (`set_helper_threads`), started in this process on first use;
+    None while the setting is 0 (another thread may have changed it)."""
+    with _helpers_lock:
+        if _helpers["count"] == 0:
+            return None
+        if _helpers["pool"] is None or _helpers["pid"] != os.getpid():
+            # torch.get_num_threads in each new thread applies torch's thread setting there
+            # before its first op (else MKL's first product in it may use every core).
+            pool = ThreadPoolExecutor(
+                max_workers=_helpers["count"],
+                thread_name_prefix="pireps-helper",
+                initializer=torch.get_num_threads,
+            )
+            _helpers.update(pool=pool, pid=os.getpid())
+        return _helpers["pool"]
 
 
 def split_batch(
@@ -439,8 +456,10 @@ def split_batch(
     for i in range(1, shares):
         rows = slice(bounds[i], bounds[i + 1])
         try:
+            if pool is None:  # the helpers were set to 0 since `shares` was counted
+                raise RuntimeError
             pending.append((pool.submit(helper, rows, i), rows, i))
-        except RuntimeError:  # the interpreter is shutting down: it starts no threads
+        except RuntimeError:  # or the pool was shut down, or so is the interpreter
             mine.append((rows, i))
     try:
         for rows, index in mine:

@@ -320,6 +320,37 @@ def test_split_batch_gives_every_row_once_and_waits_for_every_share(monkeypatch)
             set_helper_threads(bad)
 
 
+def test_threads_that_start_the_helpers_at_once_share_one_pool(monkeypatch):
+    """User threads that solve duals at the same time start one pool between them, and a
+    split that finds the helpers set to 0 under it runs every share on its caller."""
+    set_helper_threads(2)
+    try:
+        start, pools = threading.Barrier(8), []
+
+        def first_use() -> None:
+            start.wait(10)
+            pools.append(threads._pool())
+
+        users = [threading.Thread(target=first_use) for _ in range(8)]
+        for user in users:
+            user.start()
+        for user in users:
+            user.join(10)
+        assert len(pools) == 8 and all(pool is pools[0] for pool in pools)
+        assert pools[0] is not None
+    finally:
+        set_helper_threads(0)
+    assert threads._pool() is None
+    # `shares` counted with 2 helpers, the pool gone by the time the split asks for it
+    monkeypatch.setattr(threads, "MIN_SPLIT_VALUES", 1)
+    monkeypatch.setitem(threads._helpers, "count", 2)
+    monkeypatch.setattr(threads, "_pool", lambda: None)
+    ran_on: list[tuple[int, str]] = []
+    split_batch(lambda rows, share: ran_on.append((share, threading.current_thread().name)), 9, 9)
+    caller = threading.current_thread().name
+    assert sorted(ran_on) == [(0, caller), (1, caller), (2, caller)]
+
+
 def _cgroup(tmp_path: Path, proc: str, files: dict[str, str]) -> float | None:
     for name, text in files.items():
         path = tmp_path / "fs" / name
