@@ -317,8 +317,11 @@ def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypa
         for batch, width, num in shapes:
             columns = torch.randn(batch, width, num, generator=g, dtype=torch.float64)
             z = 3 * torch.randn(batch, num, generator=g, dtype=torch.float64)
+            coef = torch.randn(batch, width, generator=g, dtype=torch.float64)
             threads.set_helper_threads(0)
             alone = objective.moments(columns, z)
+            logits = (coef[:, None, :] @ columns).squeeze(-2)  # as `column_logits` has them
+            alone_logits = objective.moments(columns, logits)
             threads.set_helper_threads(count)
             # above TILE_SAMPLES a tile for each thread (one tile: no split)
             for shares in (1, count + 1):
@@ -328,6 +331,12 @@ def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypa
                 used.clear()
                 split = objective.moments(columns, z, out=out)
                 assert torch.equal(split[0], alone[0]) and torch.equal(split[1], alone[1])
+                # the logits computed in the shares, into a buffer: the same bits again
+                buffer = torch.full((batch + 1, num), math.nan, dtype=torch.float64)
+                fused = objective.moments(columns, buffer, out=out, coefficients=coef)
+                assert torch.equal(buffer[:batch], logits)
+                assert torch.equal(fused[0], alone_logits[0])
+                assert torch.equal(fused[1], alone_logits[1])
                 tiles = out.shape[0] // objective.tile_shape(batch, width, num)[0]
                 groups = -(-batch // objective.tile_shape(batch, width, num)[0])
                 # every thread took a share where there were enough problems and tiles

@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 
 from pireps_torch.algorithms.dual.objective import (
-    column_logits,
+    logit_coefficients,
     moments,
     newton_system,
     objective_from_moments,
@@ -128,8 +128,8 @@ def solve_newton(
     buffer = empty(workspace, "weighted", tile_shape(*design.shape, shares), design)
     logits_buffer, exp_buffer = empty(workspace, "logits", (2, batch, design.shape[-1]), design)
 
-    z = column_logits(design, theta / nu[:, None], nu, logits_buffer)
-    top, gram = moments(design, z, group, buffer, exp_buffer)
+    coef = logit_coefficients(theta / nu[:, None], nu)
+    top, gram = moments(design, logits_buffer, group, buffer, exp_buffer, coefficients=coef)
     value = objective_from_moments(top, gram, nu, kl_bound, num)
     done = torch.zeros(batch, dtype=torch.bool, device=device)
     converged = torch.zeros(batch, dtype=torch.bool, device=device)  # done by the stopping test
@@ -195,8 +195,10 @@ def solve_newton(
                 for t in (theta, beta, nu, value, damping, new_theta, new_beta, new_nu, top, gram)
             )
             done, converged, no = done[keep], converged[keep], no[keep]
-        z = column_logits(design, new_theta / new_nu[:, None], new_nu, logits_buffer)
-        trial = (new_theta, new_beta, new_nu, *moments(design, z, group, buffer, exp_buffer))
+        # the trial point's logits and moments, in one pass of shares (`moments`)
+        coef = logit_coefficients(new_theta / new_nu[:, None], new_nu)
+        gram_of = moments(design, logits_buffer, group, buffer, exp_buffer, coefficients=coef)
+        trial = (new_theta, new_beta, new_nu, *gram_of)
     if trial is not None:  # the budget ran out: the last step is taken if it is accepted
         theta, beta, nu, _, _, _ = _accept(
             trial, theta, beta, nu, value, damping, done, kl_bound, num

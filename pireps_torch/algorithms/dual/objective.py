@@ -44,12 +44,17 @@ def column_logits(
     product per problem, which the Newton solver uses (equal to `logits` up to rounding;
     with the samples contiguous it is a few times faster than from the rows). ``out``, a
     buffer of at least (B, N) that the caller keeps, takes the result."""
-    coef = torch.cat([-theta, (1.0 / nu)[:, None], torch.zeros_like(nu)[:, None]], dim=-1)
+    coef = logit_coefficients(theta, nu)
     if out is None:
         return (coef[:, None, :] @ columns).squeeze(-2)  # z = Ā/ν − θ̃ᵀφ, (B, N)
     z = out[: coef.shape[0]]
     torch.bmm(coef[:, None, :], columns, out=z[:, None, :])
     return z
+
+
+def logit_coefficients(theta: torch.Tensor, nu: torch.Tensor) -> torch.Tensor:
+    """c = [−θ̃, 1/ν, 0] (B, k+2): the logits are z = c·d for the design rows d = [φ, Ā, 1]."""
+    return torch.cat([-theta, (1.0 / nu)[:, None], torch.zeros_like(nu)[:, None]], dim=-1)
 
 
 def temperature(inv_scale: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
@@ -83,10 +88,17 @@ def moments(
     group: SampleGroup = LOCAL,
     out: torch.Tensor | None = None,
     exp_out: torch.Tensor | None = None,
+    *,
+    coefficients: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The max m of the logits z (B, N) and the Gram matrix Σ_i e^(z_i − m) d_i d_iᵀ of the
     design rows d_i, given as columns (B, k+2, N), shape (B, k+2, k+2), both over the
     samples of all processes.
+
+    With ``coefficients`` c (B, k+2) (`logit_coefficients`), ``z`` is a buffer of at least
+    (B, N) that `moments` first fills with the logits z = c·d, as `column_logits` does: on
+    one process in the shares of the products below, so that the helper threads compute
+    their problems' logits too.
 
     Two reductions through ``group`` (the max, then one sum of the Gram matrix's upper
     triangle, (k+2)(k+3)/2 numbers per problem; the matrix is symmetric). ``out`` and
@@ -103,8 +115,21 @@ def moments(
     (`tile_shape` with ``shares``; as many threads share the work as it holds tiles).
     """
     batch, width, num = columns.shape
-    top = group.max(_amax(z))
+    # The logits of each share with its products: on one process the max is by problem.
+    in_shares = coefficients is not None and group.size == 1
+    if coefficients is not None:
+        z = z[:batch]
+        if not in_shares:  # the max over all processes comes between the two
+            torch.bmm(coefficients[:, None, :], columns, out=z[:, None, :])
+    top = columns.new_empty(batch) if in_shares else group.max(_amax(z))
     e = (torch.empty_like(z) if exp_out is None else exp_out)[:batch]
+
+    def exponentials(rows: slice) -> None:  # e^(z − m) of these problems' samples
+        if in_shares:
+            torch.bmm(coefficients[rows, None, :], columns[rows], out=z[rows, None, :])
+            top[rows] = _amax(z[rows])
+        torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
+
     problems, _, samples = tile_shape(batch, width, num)
     if out is None:
         out = columns.new_empty(problems, width, samples)
@@ -112,7 +137,7 @@ def moments(
         gram = columns.new_empty(batch, width, width)
 
         def weighted_gram(rows: slice, share: int) -> None:
-            torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
+            exponentials(rows)
             scaled = torch.mul(columns[rows], e[rows, None, :], out=out[rows])
             torch.bmm(scaled, columns[rows].transpose(-1, -2), out=gram[rows])
 
@@ -122,7 +147,7 @@ def moments(
 
         def tiled_gram(groups: slice, share: int) -> None:
             rows = slice(groups.start * problems, min(groups.stop * problems, batch))
-            torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
+            exponentials(rows)
             own = out[share * problems : (share + 1) * problems]  # this thread's tile
             for first in range(rows.start, rows.stop, problems):
                 group_rows = slice(first, min(first + problems, rows.stop))
