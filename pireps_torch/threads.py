@@ -362,7 +362,8 @@ def _after_fork_in_child() -> None:
     _helpers_lock = threading.Lock()  # another thread of the parent may have held it
 
 
-os.register_at_fork(after_in_child=_after_fork_in_child)
+if hasattr(os, "register_at_fork"):  # not on Windows, which does not fork
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def set_helper_threads(count: int) -> None:

@@ -310,7 +310,7 @@ def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypa
     g = torch.Generator().manual_seed(count)
     tiled = objective.TILE_SAMPLES + 905  # tiles of samples, the last one partial
     try:
-        # shares of 1 problem would round differently (another path in torch): none is made
+        # shares of 1 problem would round differently beside 2+ intra-op threads: none is made
         shapes = [(70, 16, 800), (7, 16, 801), (3, 29, 2000), (2, 16, 800), (1, 4, 50)]
         # tiles of 3 problems (TILE_VALUES // (17 · TILE_SAMPLES)), the last one partial
         shapes += [(10, 17, tiled), (2, 17, tiled)]

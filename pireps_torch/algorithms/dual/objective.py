@@ -41,9 +41,10 @@ def column_logits(
     columns: torch.Tensor, theta: torch.Tensor, nu: torch.Tensor, out: torch.Tensor | None = None
 ) -> torch.Tensor:
     """`logits` from the design columns [φ, Ā, 1]ᵀ (B, k+2, N) and ν (B,): one vector-matrix
-    product per problem, which the Newton solver uses (equal to `logits` up to rounding;
-    with the samples contiguous it is a few times faster than from the rows). ``out``, a
-    buffer of at least (B, N) that the caller keeps, takes the result."""
+    product per problem, as `moments` computes them for the Newton solver (equal to
+    `logits` up to rounding; with the samples contiguous it is a few times faster than from
+    the rows). ``out``, a buffer of at least B rows of N that the caller keeps, takes the
+    result."""
     coef = logit_coefficients(theta, nu)
     if out is None:
         return (coef[:, None, :] @ columns).squeeze(-2)  # z = Ā/ν − θ̃ᵀφ, (B, N)
@@ -96,7 +97,7 @@ def moments(
     samples of all processes.
 
     With ``coefficients`` c (B, k+2) (`logit_coefficients`), ``z`` is a buffer of at least
-    (B, N) that `moments` first fills with the logits z = c·d, as `column_logits` does: on
+    B rows of N that `moments` first fills with the logits z = c·d, as `column_logits` does: on
     one process in the shares of the products below, so that the helper threads compute
     their problems' logits too.
 
@@ -109,8 +110,10 @@ def moments(
 
     The products are split by problem between this thread and the run's helper threads
     where it has any (`pireps_torch.threads.split_batch`), so that each problem's product is
-    the same bits either way: in shares of at least two problems (torch computes a batch of
-    one matrix by another path, which rounds differently), and above TILE_SAMPLES samples in
+    the same bits either way: in shares of at least two problems (with two or more intra-op
+    threads MKL splits the product of a batch of one matrix over them, which rounds
+    differently; at one thread, as `threads=auto` runs helpers, it does not), and above
+    TILE_SAMPLES samples in
     whole groups of a tile's problems, each thread with a tile of its own in ``out``
     (`tile_shape` with ``shares``; as many threads share the work as it holds tiles).
     """
