@@ -277,18 +277,16 @@ def test_tiled_gram_equals_the_one_product(num):
         exp_out=torch.full((batch + 2, num), math.nan, dtype=torch.float64),
     )
     assert torch.equal(buffered[0], top) and torch.equal(buffered[1], gram)
-    logits = objective.column_logits(
-        columns[:, :3],
-        torch.ones(batch, 1, dtype=torch.float64),
-        torch.full((batch,), 2.0, dtype=torch.float64),
+    # the logits computed by `moments` into a buffer it is given (one row more than needed)
+    coef = objective.logit_coefficients(
+        torch.ones(batch, 1, dtype=torch.float64), torch.full((batch,), 2.0, dtype=torch.float64)
     )
-    into = objective.column_logits(
-        columns[:, :3],
-        torch.ones(batch, 1, dtype=torch.float64),
-        torch.full((batch,), 2.0, dtype=torch.float64),
-        torch.full((batch + 1, num), math.nan, dtype=torch.float64),
-    )
-    assert torch.equal(into, logits)
+    logits = (coef[:, None, :] @ columns[:, :3]).squeeze(-2)
+    into = torch.full((batch + 1, num), math.nan, dtype=torch.float64)
+    from_coef = objective.moments(columns[:, :3], into, coefficients=coef)
+    assert torch.equal(into[:batch], logits)
+    from_logits = objective.moments(columns[:, :3], logits)
+    assert torch.equal(from_coef[0], from_logits[0]) and torch.equal(from_coef[1], from_logits[1])
 
 
 @pytest.mark.parametrize("count", [1, 2, 3])
@@ -320,7 +318,7 @@ def test_helper_threads_change_no_bit_of_the_gram_matrix_or_the_weights(monkeypa
             coef = torch.randn(batch, width, generator=g, dtype=torch.float64)
             threads.set_helper_threads(0)
             alone = objective.moments(columns, z)
-            logits = (coef[:, None, :] @ columns).squeeze(-2)  # as `column_logits` has them
+            logits = (coef[:, None, :] @ columns).squeeze(-2)  # z = c·d, as `moments` fills them
             alone_logits = objective.moments(columns, logits)
             threads.set_helper_threads(count)
             # above TILE_SAMPLES a tile for each thread (one tile: no split)

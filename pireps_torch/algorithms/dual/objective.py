@@ -37,24 +37,11 @@ def logits(
     return z, nu
 
 
-def column_logits(
-    columns: torch.Tensor, theta: torch.Tensor, nu: torch.Tensor, out: torch.Tensor | None = None
-) -> torch.Tensor:
-    """`logits` from the design columns [φ, Ā, 1]ᵀ (B, k+2, N) and ν (B,): one vector-matrix
-    product per problem, as `moments` computes them for the Newton solver (equal to
-    `logits` up to rounding; with the samples contiguous it is a few times faster than from
-    the rows). ``out``, a buffer of at least B rows of N that the caller keeps, takes the
-    result."""
-    coef = logit_coefficients(theta, nu)
-    if out is None:
-        return (coef[:, None, :] @ columns).squeeze(-2)  # z = Ā/ν − θ̃ᵀφ, (B, N)
-    z = out[: coef.shape[0]]
-    torch.bmm(coef[:, None, :], columns, out=z[:, None, :])
-    return z
-
-
 def logit_coefficients(theta: torch.Tensor, nu: torch.Tensor) -> torch.Tensor:
-    """c = [−θ̃, 1/ν, 0] (B, k+2): the logits are z = c·d for the design rows d = [φ, Ā, 1]."""
+    """c = [−θ̃, 1/ν, 0] (B, k+2) from θ̃ (B, k) and ν (B,): the logits z = Ā/ν − θ̃ᵀφ are
+    c·d for the design rows d = [φ, Ā, 1], which `moments` computes from the design columns
+    (B, k+2, N) as one vector-matrix product per problem (equal to `logits` up to rounding;
+    with the samples contiguous it is a few times faster than from the rows)."""
     return torch.cat([-theta, (1.0 / nu)[:, None], torch.zeros_like(nu)[:, None]], dim=-1)
 
 
@@ -97,9 +84,9 @@ def moments(
     samples of all processes.
 
     With ``coefficients`` c (B, k+2) (`logit_coefficients`), ``z`` is a buffer of at least
-    B rows of N that `moments` first fills with the logits z = c·d, as `column_logits` does: on
-    one process in the shares of the products below, so that the helper threads compute
-    their problems' logits too.
+    B rows of N that `moments` first fills with the logits z = c·d: on one process in the
+    shares of the products below, so that the helper threads compute their problems'
+    logits too.
 
     Two reductions through ``group`` (the max, then one sum of the Gram matrix's upper
     triangle, (k+2)(k+3)/2 numbers per problem; the matrix is symmetric). ``out`` and
@@ -113,23 +100,27 @@ def moments(
     the same bits either way: in shares of at least two problems (with two or more intra-op
     threads MKL splits the product of a batch of one matrix over them, which rounds
     differently; at one thread, as `threads=auto` runs helpers, it does not), and above
-    TILE_SAMPLES samples in
-    whole groups of a tile's problems, each thread with a tile of its own in ``out``
-    (`tile_shape` with ``shares``; as many threads share the work as it holds tiles).
+    TILE_SAMPLES samples in whole groups of a tile's problems, each thread with a tile of
+    its own in ``out`` (`tile_shape` with ``shares``; as many threads share the work as it
+    holds tiles).
     """
     batch, width, num = columns.shape
     # The logits of each share with its products: on one process the max is by problem.
     in_shares = coefficients is not None and group.size == 1
     if coefficients is not None:
         z = z[:batch]
-        if not in_shares:  # the max over all processes comes between the two
-            torch.bmm(coefficients[:, None, :], columns, out=z[:, None, :])
+
+    def fill_logits(rows: slice) -> None:  # z = c·d of these problems' samples
+        torch.bmm(coefficients[rows, None, :], columns[rows], out=z[rows, None, :])
+
+    if coefficients is not None and not in_shares:  # the max over all processes comes between
+        fill_logits(slice(None))
     top = columns.new_empty(batch) if in_shares else group.max(_amax(z))
     e = (torch.empty_like(z) if exp_out is None else exp_out)[:batch]
 
     def exponentials(rows: slice) -> None:  # e^(z − m) of these problems' samples
         if in_shares:
-            torch.bmm(coefficients[rows, None, :], columns[rows], out=z[rows, None, :])
+            fill_logits(rows)
             top[rows] = _amax(z[rows])
         torch.sub(z[rows], top[rows, None], out=e[rows]).exp_()
 
