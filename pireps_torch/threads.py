@@ -38,7 +38,7 @@ import math
 import os
 import threading
 from collections.abc import Callable, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -412,6 +412,17 @@ def _pool() -> ThreadPoolExecutor | None:
         return _helpers["pool"]
 
 
+def _submit(pool: ThreadPoolExecutor | None, fn: Callable[..., None], *args: Any) -> Future | None:
+    """``pool.submit(fn, *args)``, or None where there is no pool (the helpers were set to 0
+    since the shares were counted) or it takes no work (shut down, or so is the interpreter)."""
+    if pool is None:
+        return None
+    try:
+        return pool.submit(fn, *args)
+    except RuntimeError:
+        return None
+
+
 def split_batch(
     fn: Callable[[slice, int], None],
     batch: int,
@@ -456,12 +467,11 @@ def split_batch(
     pending, mine = [], [(slice(bounds[0], bounds[1]), 0)]
     for i in range(1, shares):
         rows = slice(bounds[i], bounds[i + 1])
-        try:
-            if pool is None:  # the helpers were set to 0 since `shares` was counted
-                raise RuntimeError
-            pending.append((pool.submit(helper, rows, i), rows, i))
-        except RuntimeError:  # or the pool was shut down, or so is the interpreter
+        future = _submit(pool, helper, rows, i)
+        if future is None:  # no helper takes it: the caller's
             mine.append((rows, i))
+        else:
+            pending.append((future, rows, i))
     try:
         for rows, index in mine:
             fn(rows, index)
